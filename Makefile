@@ -1,0 +1,37 @@
+# Two-command setup: `make demo` and `make test` each create .venv from the pinned set when needed.
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+PYTEST_ARGS ?=
+
+.PHONY: venv test lint unit demo lock clean
+
+venv: $(STAMP)
+
+# Reinstalls only when the lock or the project metadata changed (a second `make test` installs nothing).
+$(STAMP): requirements.lock pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check pip==26.3
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.lock
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	@touch $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check station drivers simulators tests
+	$(VENV)/bin/ruff format --check station drivers simulators tests
+	$(VENV)/bin/mypy
+	$(VENV)/bin/lint-imports
+
+test: lint
+	$(VENV)/bin/pytest -q -n 2 --dist loadgroup $(PYTEST_ARGS)
+
+# Refresh the pinned set from the current venv (after changing dependencies in pyproject.toml).
+lock: $(STAMP)
+	@{ echo "# Pinned set that CI installs: runtime + dev + train extras. Regenerate with 'make lock'."; \
+	  $(PY) -m pip freeze --exclude-editable | grep -v '^glue-station' | sed 's/^torch==2.13.0+cpu/torch==2.13.0/'; \
+	  $(PY) -m pip freeze --all | grep -E '^(setuptools|wheel)=='; } > requirements.lock
+
+clean:
+	rm -rf $(VENV) build *.egg-info .mypy_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""Real device drivers implementing station.interfaces."""

@@ -1,0 +1,1 @@
+"""Calibration: files, boards, stereo (Zhang) and hand-eye."""

@@ -1,0 +1,1 @@
+"""Measurement: MTCNN cascade, key-point refinement, triangulation and bead metrics."""
