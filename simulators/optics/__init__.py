@@ -1,0 +1,45 @@
+"""Optical cell simulator: stereo laser-stripe images of glue beads with exact ground truth.
+
+Public API (contract 2 of the team brief; keep these names working):
+
+- ``render_random_section(seed, *, glue=None, bead_present=None, config=None) -> RenderedPair``
+- ``write_dataset(out_dir, count, seed, *, glue=None, config=None) -> Path``
+- ``render_pair_at(world, cam2base, rig=None, rng=None, *, effects=None, laser_on=True,
+  ambient_fullwell=None) -> RenderedPair`` for the simulated cell (and calibration boards)
+- ``RenderedPair`` (``.left``, ``.right`` uint8 mono, ``.truth`` DESIGN.md 6 dict, ``.stereo``), ``Rig``,
+  ``RigSpec``, ``default_rig()``, ``build_rig()``, ``Effects``, ``SectionConfig``.
+"""
+
+from simulators.optics.dataset import (
+    SectionConfig,
+    head_pose_at,
+    pair_seed,
+    random_section_scene,
+    render_random_section,
+    write_dataset,
+)
+from simulators.optics.effects import GLUE_OPTICS, Effects, GlueOptics
+from simulators.optics.render import TRUTH_KEYS, BoardView, RenderedPair, render_pair_at
+from simulators.optics.rig import Rig, RigSpec, build_rig, default_rig, load_rig_spec, write_cell_files
+
+__all__ = [
+    "GLUE_OPTICS",
+    "TRUTH_KEYS",
+    "BoardView",
+    "Effects",
+    "GlueOptics",
+    "RenderedPair",
+    "Rig",
+    "RigSpec",
+    "SectionConfig",
+    "build_rig",
+    "default_rig",
+    "head_pose_at",
+    "load_rig_spec",
+    "pair_seed",
+    "random_section_scene",
+    "render_pair_at",
+    "render_random_section",
+    "write_cell_files",
+    "write_dataset",
+]

@@ -1,0 +1,146 @@
+"""Command line of the optics simulator (``python -m simulators.optics <verb>``).
+
+Verbs: ``render`` writes a dataset (NNNNNN_left.png, NNNNNN_right.png, NNNNNN.json, stereo.yaml);
+``write-config`` writes the simulated cell's rig.yaml and its TRUE stereo.yaml and hand_eye.yaml;
+``examples`` writes one cropped example pair per glue kind; ``bench`` prints milliseconds per rendered pair.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from station.errors import StationError
+
+GLUE_CHOICES = ("white", "blue", "black", "mixed")
+
+
+def _config(path: str | None) -> object:
+    from simulators.optics.dataset import SectionConfig
+    from simulators.optics.rig import load_rig_spec
+
+    if path is None:
+        return None
+    return SectionConfig(rig=load_rig_spec(path))
+
+
+def _render(args: argparse.Namespace) -> int:
+    from simulators.optics.dataset import write_dataset
+
+    glue = None if args.glue == "mixed" else args.glue
+    t0 = time.perf_counter()
+    out = write_dataset(args.out, args.count, args.seed, glue=glue, config=_config(args.config))  # type: ignore[arg-type]
+    dt = time.perf_counter() - t0
+    print(json.dumps({"out": str(out), "count": args.count, "seed": args.seed, "seconds": round(dt, 3)}))
+    return 0
+
+
+def _write_config(args: argparse.Namespace) -> int:
+    from simulators.optics.rig import load_rig_spec, write_cell_files
+
+    spec = load_rig_spec(args.rig) if args.rig else None
+    paths = write_cell_files(args.out, spec)
+    print(json.dumps({k: str(v) for k, v in paths.items()}))
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from simulators.optics.dataset import render_random_section
+
+    render_random_section(args.seed)  # warm the caches (rays, fixed-pattern noise)
+    wall, cpu = [], []
+    for i in range(args.count):
+        t0, c0 = time.perf_counter(), time.process_time()
+        render_random_section(args.seed + 1 + i)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    wall.sort()
+    cpu.sort()
+    doc = {
+        "pairs": args.count,
+        "wall_ms_median": round(1000 * wall[len(wall) // 2], 1),
+        "cpu_ms_median": round(1000 * cpu[len(cpu) // 2], 1),
+        "wall_ms_max": round(1000 * wall[-1], 1),
+    }
+    print(json.dumps(doc))
+    return 0
+
+
+EXAMPLE_SEEDS = {"white": 12, "blue": 17, "black": 14}
+CROP_PX = (384, 192)
+
+
+def _crop(img: object, centre: tuple[float, float]) -> tuple[object, list[int]]:
+    import numpy as np
+
+    a = np.asarray(img)
+    h, w = a.shape
+    cw, ch = CROP_PX
+    x0 = int(min(max(round(centre[0] - cw / 2), 0), w - cw))
+    y0 = int(min(max(round(centre[1] - ch / 2), 0), h - ch))
+    return a[y0 : y0 + ch, x0 : x0 + cw], [x0, y0]
+
+
+def _examples(args: argparse.Namespace) -> int:
+    import cv2
+
+    from simulators.optics.dataset import render_random_section
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for glue, seed in EXAMPLE_SEEDS.items():
+        pair = render_random_section(seed, glue=glue, bead_present=True)
+        doc: dict[str, object] = {"seed": seed, "glue": glue, "crop_size_px": list(CROP_PX), "truth": pair.truth}
+        for side in ("left", "right"):
+            x1, y1, x2, y2 = pair.truth[f"bbox_{side}_px"]
+            crop, origin = _crop(getattr(pair, side), ((x1 + x2) / 2, (y1 + y2) / 2))
+            cv2.imwrite(str(out / f"{glue}_{side}.png"), crop)
+            doc[f"crop_{side}_origin_px"] = origin
+        (out / f"{glue}.json").write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    print(json.dumps({"out": str(out), "glues": list(EXAMPLE_SEEDS)}))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m simulators.optics", description=__doc__)
+    sub = parser.add_subparsers(dest="verb", required=True)
+    r = sub.add_parser("render", help="write a dataset of rendered stereo pairs with ground truth")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--count", "--n", dest="count", type=int, required=True, help="number of pairs")
+    r.add_argument("--seed", type=int, default=0, help="dataset seed (same seed, same files)")
+    r.add_argument("--glue", choices=GLUE_CHOICES, default="mixed", help="glue kind (default: mixed)")
+    r.add_argument(
+        "--config", default=None, help="rig YAML (default: the built-in rig = configs/sim-cell/rig.yaml)"
+    )
+    r.set_defaults(handler=_render)
+    w = sub.add_parser("write-config", help="write rig.yaml, the true stereo.yaml and hand_eye.yaml")
+    w.add_argument("--out", default="configs/sim-cell", help="output folder (default: configs/sim-cell)")
+    w.add_argument("--rig", default=None, help="rig YAML to start from (default: the built-in rig)")
+    w.set_defaults(handler=_write_config)
+    e = sub.add_parser("examples", help="write one small cropped example pair per glue kind (for the docs)")
+    e.add_argument("--out", default="simulators/optics/examples")
+    e.set_defaults(handler=_examples)
+    b = sub.add_parser("bench", help="time the renderer (ms per pair, one process)")
+    b.add_argument("--count", type=int, default=10)
+    b.add_argument("--seed", type=int, default=1000)
+    b.set_defaults(handler=_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        code: int = args.handler(args)
+        return code
+    except StationError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"INPUT: {exc}", file=sys.stderr)
+        return 2
+
+
+__all__ = ["Path", "build_parser", "main"]

@@ -1,0 +1,196 @@
+"""Random bead sections and datasets of them (training data for the cascade, test data for measurement).
+
+``render_random_section(seed)`` builds a random part (substrate, seam, bead family, smooth variation,
+defects), picks a section, places the head the way a recipe would (laser plane perpendicular to the seam,
+stand-off along the surface normal) with realistic pose scatter, and renders it with ``render_pair_at``.
+The same seed gives the same images and truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from simulators.optics.effects import Effects
+from simulators.optics.render import RenderedPair, render_pair_at
+from simulators.optics.rig import Rig, RigSpec, build_rig, default_rig
+from simulators.world import GLUE_KINDS, Bead, Defect, Part, World, random_part
+from station.calibration.files import save_stereo
+from station.errors import InputError
+from station.geometry import FloatArray, compose, invert, make_transform
+
+
+@dataclass(frozen=True)
+class SectionConfig:
+    """How random sections are drawn and rendered."""
+
+    rig: RigSpec | None = None
+    effects: Effects = field(default_factory=lambda: Effects())
+    bead_present_rate: float = 0.85
+    stand_off_jitter_mm: float = 12.0
+    tilt_jitter_deg: float = 6.0  # about the seam direction (laser no longer normal to the surface)
+    pitch_jitter_deg: float = 5.0  # about the stripe direction
+    yaw_jitter_deg: float = 3.0  # laser plane not quite perpendicular to the seam
+    lateral_jitter_mm: float = 12.0  # bead away from the image centre along the stripe
+    part2base: tuple[float, ...] = (0.0, 0.0, 0.0, 550.0, -120.0, 80.0)  # rotvec (rad) + translation (mm)
+
+
+def _rig_for(config: SectionConfig | None) -> Rig:
+    if config is None or config.rig is None:
+        return default_rig()
+    return build_rig(config.rig)
+
+
+def head_pose_at(
+    part: Part, s_mm: float, stand_off_mm: float, jitter: FloatArray | None = None
+) -> FloatArray:
+    """``head2part`` for a section: head z into the surface normal, head y along the seam, laser plane
+    perpendicular to the seam; ``jitter`` = (tilt, pitch, yaw rad, lateral mm, stand-off mm) scatter."""
+    sec2part = part.seam_frame(s_mm)
+    j = np.zeros(5) if jitter is None else np.asarray(jitter, dtype=np.float64)
+    # head axes in the section frame (x across, y along, z normal): head z = -normal, y = along, x = y cross z
+    head_axes = np.eye(4)
+    head_axes[:3, 0] = [-1.0, 0.0, 0.0]
+    head_axes[:3, 1] = [0.0, 1.0, 0.0]
+    head_axes[:3, 2] = [0.0, 0.0, -1.0]
+    head_axes[:3, 3] = [j[3], 0.0, stand_off_mm + j[4]]
+    # scatter: rotate about the head's y (tilt), x (pitch) and z (yaw) around the aimed surface point
+    aim = make_transform(np.zeros(3), [0.0, 0.0, stand_off_mm + j[4]])
+    rot = make_transform(np.array([j[1], j[0], j[2]]), np.zeros(3))
+    scatter = compose(aim, rot, invert(aim))
+    return compose(sec2part, head_axes, scatter)
+
+
+def _choose_section(rng: np.random.Generator, part: Part, want_bead: bool) -> tuple[Part, float]:
+    """A section arclength (and the part, with a gap inserted there when no bead is wanted)."""
+    bead = part.bead
+    assert bead is not None
+    length = part.seam.length_mm
+    for _ in range(50):
+        s = float(rng.uniform(15.0, max(length - 15.0, 16.0)))
+        near = [d for d in bead.defects if d.kind == "gap" and abs(d.s_mm - s) < d.length_mm / 2 + 4.0]
+        if want_bead and not near:
+            return part, s
+        if not want_bead:
+            break
+    if want_bead:
+        # strip the gaps, the seam is too short to avoid them
+        bead = Bead(**{**bead.__dict__, "defects": tuple(d for d in bead.defects if d.kind != "gap")})
+        return Part(part.substrate, part.seam, bead, part.part2base, part.name), s
+    gap = Defect("gap", s, float(rng.uniform(14.0, 30.0)))
+    bead = Bead(**{**bead.__dict__, "defects": (*bead.defects, gap)})
+    return Part(part.substrate, part.seam, bead, part.part2base, part.name), s
+
+
+def random_section_scene(
+    seed: int,
+    *,
+    glue: str | None = None,
+    bead_present: bool | None = None,
+    config: SectionConfig | None = None,
+) -> tuple[World, FloatArray, Rig, np.random.Generator, dict[str, Any]]:
+    """The world, cam2base, rig and the rng for rendering of the random section ``seed``."""
+    if glue is not None and glue not in GLUE_KINDS:
+        raise InputError(f"glue must be one of {GLUE_KINDS} or None, got {glue!r}")
+    cfg = config or SectionConfig()
+    rig = _rig_for(cfg)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x0B5E]))
+    want_bead = bool(rng.random() < cfg.bead_present_rate) if bead_present is None else bool(bead_present)
+    p = np.asarray(cfg.part2base, dtype=np.float64)
+    part2base = make_transform(p[:3], p[3:])
+    part = random_part(rng, glue=glue, part2base=part2base)
+    part, s = _choose_section(rng, part, want_bead)
+    bead = part.bead
+    assert bead is not None
+    jitter = np.array(
+        [
+            math.radians(rng.normal(0.0, cfg.tilt_jitter_deg / 2)),
+            math.radians(rng.normal(0.0, cfg.pitch_jitter_deg / 2)),
+            math.radians(rng.normal(0.0, cfg.yaw_jitter_deg / 2)),
+            float(rng.uniform(-cfg.lateral_jitter_mm, cfg.lateral_jitter_mm)),
+            float(rng.uniform(-cfg.stand_off_jitter_mm, cfg.stand_off_jitter_mm)),
+        ]
+    )
+    head2part = head_pose_at(part, s, rig.spec.geometry.stand_off_mm, jitter)
+    cam2base = compose(part.part2base, head2part, rig.cam2head)
+    w, h, off = bead.profile_at(np.array([s]), part.seam.length_mm)
+    info = {
+        "seed": int(seed),
+        "s_mm": s,
+        "family": bead.family,
+        "translucent": bead.translucent,
+        "substrate": part.substrate.kind,
+        "nominal_width_mm": float(w[0]),
+        "nominal_height_mm": float(h[0]),
+        "lateral_offset_mm": float(off[0]),
+        "jitter": jitter.tolist(),
+    }
+    return World(parts=(part,)), cam2base, rig, rng, info
+
+
+def render_random_section(
+    seed: int,
+    *,
+    glue: str | None = None,
+    bead_present: bool | None = None,
+    config: SectionConfig | None = None,
+) -> RenderedPair:
+    """Render one random bead section; the same arguments give the same pair."""
+    cfg = config or SectionConfig()
+    world, cam2base, rig, rng, info = random_section_scene(
+        seed, glue=glue, bead_present=bead_present, config=cfg
+    )
+    pair = render_pair_at(world, cam2base, rig, rng, effects=cfg.effects)
+    return RenderedPair(
+        left=pair.left,
+        right=pair.right,
+        truth=pair.truth,
+        stereo=pair.stereo,
+        cam2base=pair.cam2base,
+        visible_left=pair.visible_left,
+        visible_right=pair.visible_right,
+        profile_cam_mm=pair.profile_cam_mm,
+        boards=pair.boards,
+        meta={**pair.meta, **info},
+    )
+
+
+def pair_seed(seed: int, index: int) -> int:
+    """The section seed of dataset item ``index`` (independent streams per item)."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+def write_pair(out_dir: Path, index: int, pair: RenderedPair) -> None:
+    stem = f"{index:06d}"
+    cv2.imwrite(str(out_dir / f"{stem}_left.png"), pair.left)
+    cv2.imwrite(str(out_dir / f"{stem}_right.png"), pair.right)
+    (out_dir / f"{stem}.json").write_text(json.dumps(pair.truth, indent=1) + "\n", encoding="utf-8")
+
+
+def write_dataset(
+    out_dir: str | Path,
+    count: int,
+    seed: int,
+    *,
+    glue: str | None = None,
+    config: SectionConfig | None = None,
+) -> Path:
+    """Write ``count`` pairs (NNNNNN_left.png, NNNNNN_right.png, NNNNNN.json) and the true stereo.yaml.
+
+    ``glue=None`` mixes the glue kinds; the same (count, seed) writes the same files.
+    """
+    if count < 0:
+        raise InputError(f"count must be >= 0, got {count}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rig = _rig_for(config)
+    save_stereo(out / "stereo.yaml", rig.stereo)
+    for i in range(count):
+        write_pair(out, i, render_random_section(pair_seed(seed, i), glue=glue, config=config))
+    return out

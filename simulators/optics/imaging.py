@@ -1,0 +1,277 @@
+"""Image-formation building blocks: splatting light, speckle, textures, ambient light and the sensor model.
+
+Everything works in electrons per pixel (float32) until the sensor model turns them into 8-bit DN. Costly
+per-camera constants (pixel rays, vignetting, fixed-pattern noise) are cached.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from simulators.optics.effects import Effects
+from simulators.optics.rig import CameraSpec
+from station.geometry import FloatArray, PinholeCamera
+
+F32 = NDArray[np.float32]
+
+
+def as_f32(a: object) -> F32:
+    """View (or convert) an array as float32; also gives OpenCV's loosely typed results a type."""
+    out: F32 = np.asarray(a, dtype=np.float32)
+    return out
+
+
+SIGMA_LEVELS_PX = np.array([0.6, 0.85, 1.2, 1.7, 2.4, 3.4, 4.8, 6.8, 9.6, 13.6])
+TEXTURE_TEXELS = 512
+TEXTURE_MM_PER_TEXEL = 0.12
+
+
+# ------------------------------------------------------------------------------------------ camera caches
+
+
+def _cam_key(cam: PinholeCamera) -> tuple[bytes, bytes, tuple[int, int]]:
+    return cam.K.tobytes(), cam.dist.tobytes(), cam.image_size_px
+
+
+@functools.lru_cache(maxsize=16)
+def _grid_rays_cached(
+    key: tuple[bytes, bytes, tuple[int, int]], step_px: int
+) -> tuple[FloatArray, FloatArray]:
+    k = np.frombuffer(key[0]).reshape(3, 3)
+    cam = PinholeCamera(k, np.frombuffer(key[1]), key[2])
+    w, h = cam.image_size_px
+    us = np.arange(0, w + step_px, step_px, dtype=np.float64)
+    vs = np.arange(0, h + step_px, step_px, dtype=np.float64)
+    gu, gv = np.meshgrid(us, vs)
+    px = np.column_stack([gu.ravel(), gv.ravel()])
+    return px, cam.rays(px)
+
+
+def grid_rays(cam: PinholeCamera, step_px: int) -> tuple[FloatArray, FloatArray]:
+    """Pixel grid (every step_px, covering the image) and its unit viewing rays (camera frame)."""
+    return _grid_rays_cached(_cam_key(cam), step_px)
+
+
+@functools.lru_cache(maxsize=4)
+def _full_rays_cached(key: tuple[bytes, bytes, tuple[int, int]]) -> F32:
+    k = np.frombuffer(key[0]).reshape(3, 3)
+    dist = np.frombuffer(key[1])
+    w, h = key[2]
+    gu, gv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.stack([gu, gv], axis=-1).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
+    norm = np.asarray(cv2.undistortPoints(pts, k, dist, None, None, None, crit)).reshape(h, w, 2)
+    rays = np.concatenate([norm, np.ones((h, w, 1))], axis=-1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    return rays.astype(np.float32)
+
+
+def full_rays(cam: PinholeCamera) -> F32:
+    """H x W x 3 unit viewing rays of every pixel centre (camera frame), cached per camera."""
+    return _full_rays_cached(_cam_key(cam))
+
+
+@functools.lru_cache(maxsize=4)
+def _vignetting_cached(key: tuple[bytes, bytes, tuple[int, int]]) -> F32:
+    k = np.frombuffer(key[0]).reshape(3, 3)
+    w, h = key[2]
+    gu, gv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    x = (gu - k[0, 2]) / k[0, 0]
+    y = (gv - k[1, 2]) / k[1, 1]
+    cos2 = 1.0 / (1.0 + x * x + y * y)
+    return (cos2 * cos2).astype(np.float32)
+
+
+def vignetting(cam: PinholeCamera) -> F32:
+    """cos^4 natural vignetting map (1 on the axis)."""
+    return _vignetting_cached(_cam_key(cam))
+
+
+@functools.lru_cache(maxsize=4)
+def fixed_pattern(spec: CameraSpec) -> tuple[F32, F32]:
+    """PRNU gain map and offset map (DN: black level + DSNU) of one sensor, fixed by its noise_seed."""
+    w, h = spec.image_size
+    rng = np.random.default_rng(spec.noise_seed)
+    gain = 1.0 + spec.prnu * rng.standard_normal((h, w), dtype=np.float32)
+    col = spec.dsnu_dn * 0.5 * rng.standard_normal((1, w), dtype=np.float32)  # column FPN
+    offset = spec.dsnu_dn * rng.standard_normal((h, w), dtype=np.float32) + col + np.float32(spec.black_level_dn)
+    return gain.astype(np.float32), offset.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------- textures
+
+
+@functools.lru_cache(maxsize=64)
+def substrate_texture(seed: int, contrast: float, brushed: bool) -> F32:
+    """Tileable reflectance modulation (mean 1) of a substrate, TEXTURE_MM_PER_TEXEL per texel."""
+    rng = np.random.default_rng(seed)
+    n = TEXTURE_TEXELS
+    fine = rng.standard_normal((n, n), dtype=np.float32)
+    pad = 48
+    wrapped = as_f32(np.pad(fine, pad, mode="wrap"))
+    if brushed:
+        wrapped = as_f32(cv2.GaussianBlur(wrapped, (0, 0), sigmaX=14.0, sigmaY=0.7))
+    else:
+        wrapped = as_f32(cv2.GaussianBlur(wrapped, (0, 0), 1.2))
+    fine = np.ascontiguousarray(wrapped[pad:-pad, pad:-pad])
+    coarse = rng.standard_normal((16, 16), dtype=np.float32)
+    coarse = np.tile(coarse, (2, 2))
+    coarse = as_f32(cv2.resize(coarse, (2 * n, 2 * n), interpolation=cv2.INTER_CUBIC))[
+        n // 2 : n // 2 + n, n // 2 : n // 2 + n
+    ]
+    tex = fine / max(float(fine.std()), 1e-6) * 0.7 + coarse / max(float(coarse.std()), 1e-6) * 0.5
+    out = 1.0 + contrast * tex
+    return np.clip(out, 0.2, 2.0).astype(np.float32)
+
+
+def sample_texture(tex: F32, x_mm: FloatArray, y_mm: FloatArray) -> FloatArray:
+    """Bilinear, wrapping lookup of a substrate texture at part (x, y) mm."""
+    n = tex.shape[0]
+    u = np.nan_to_num(x_mm, nan=0.0) / TEXTURE_MM_PER_TEXEL
+    v = np.nan_to_num(y_mm, nan=0.0) / TEXTURE_MM_PER_TEXEL
+    u0 = np.floor(u)
+    v0 = np.floor(v)
+    fu, fv = u - u0, v - v0
+    i0 = np.mod(v0.astype(np.int64), n)
+    j0 = np.mod(u0.astype(np.int64), n)
+    i1, j1 = (i0 + 1) % n, (j0 + 1) % n
+    out: FloatArray = (
+        tex[i0, j0] * (1 - fu) * (1 - fv)
+        + tex[i0, j1] * fu * (1 - fv)
+        + tex[i1, j0] * (1 - fu) * fv
+        + tex[i1, j1] * fu * fv
+    )
+    return out
+
+
+# ------------------------------------------------------------------------------------------- splatting
+
+
+def splat(shape: tuple[int, int], px: FloatArray, energy: FloatArray, sigma_px: FloatArray) -> F32:
+    """Sum of Gaussian spots (unit integral times energy) centred at px, sigma per spot.
+
+    Spots are grouped into a few sigma levels; each group is splatted bilinearly (which keeps every spot's
+    centroid exact) into its bounding box and blurred once with its level's Gaussian.
+    """
+    h, w = shape
+    out = np.zeros(shape, np.float32)
+    ok = np.isfinite(px).all(axis=1) & (energy > 0) & np.isfinite(sigma_px)
+    if not np.any(ok):
+        return out
+    px, energy, sigma_px = px[ok], energy[ok], sigma_px[ok]
+    # bilinear splat adds about 1/6 px^2 of variance; take it out of the blur
+    target = np.sqrt(np.maximum(sigma_px**2 - 1.0 / 6.0, SIGMA_LEVELS_PX[0] ** 2))
+    level = np.abs(np.log(target)[:, None] - np.log(SIGMA_LEVELS_PX)[None, :]).argmin(axis=1)
+    for li in np.unique(level):
+        sel = level == li
+        s = float(SIGMA_LEVELS_PX[li])
+        pad = int(np.ceil(4 * s)) + 2
+        p = px[sel]
+        x0 = max(int(np.floor(p[:, 0].min())) - pad, 0)
+        y0 = max(int(np.floor(p[:, 1].min())) - pad, 0)
+        x1 = min(int(np.ceil(p[:, 0].max())) + pad, w - 1)
+        y1 = min(int(np.ceil(p[:, 1].max())) + pad, h - 1)
+        if x1 < x0 or y1 < y0:
+            continue
+        bw, bh = x1 - x0 + 1, y1 - y0 + 1
+        lx, ly = p[:, 0] - x0, p[:, 1] - y0
+        ix, iy = np.floor(lx).astype(np.int64), np.floor(ly).astype(np.int64)
+        fx, fy = lx - ix, ly - iy
+        e = energy[sel]
+        acc = np.zeros(bw * bh, np.float64)
+        for dx, dy, wgt in (
+            (0, 0, (1 - fx) * (1 - fy)),
+            (1, 0, fx * (1 - fy)),
+            (0, 1, (1 - fx) * fy),
+            (1, 1, fx * fy),
+        ):
+            cx, cy = ix + dx, iy + dy
+            inside = (cx >= 0) & (cx < bw) & (cy >= 0) & (cy < bh)
+            acc += np.bincount(cy[inside] * bw + cx[inside], weights=(e * wgt)[inside], minlength=bw * bh)
+        layer = acc.reshape(bh, bw).astype(np.float32)
+        layer = as_f32(cv2.GaussianBlur(layer, (0, 0), s, borderType=cv2.BORDER_CONSTANT))
+        out[y0 : y1 + 1, x0 : x1 + 1] += layer
+    return out
+
+
+def roi_of(img: F32, threshold: float, pad: int) -> tuple[slice, slice] | None:
+    """Bounding box (with padding) of the pixels above threshold, or None."""
+    rows = np.flatnonzero(img.max(axis=1) > threshold)
+    if len(rows) == 0:
+        return None
+    cols = np.flatnonzero(img[rows[0] : rows[-1] + 1].max(axis=0) > threshold)
+    h, w = img.shape
+    return (
+        slice(max(int(rows[0]) - pad, 0), min(int(rows[-1]) + pad + 1, h)),
+        slice(max(int(cols[0]) - pad, 0), min(int(cols[-1]) + pad + 1, w)),
+    )
+
+
+def speckle(rng: np.random.Generator, shape: tuple[int, int], grain_px: float, contrast: float) -> F32:
+    """Multiplicative laser speckle, mean 1: |low-pass complex Gaussian field|^2, partially averaged."""
+    re = rng.standard_normal(shape, dtype=np.float32)
+    im = rng.standard_normal(shape, dtype=np.float32)
+    s = grain_px / 2.0
+    re = as_f32(cv2.GaussianBlur(re, (0, 0), s))
+    im = as_f32(cv2.GaussianBlur(im, (0, 0), s))
+    inten = re * re + im * im
+    inten /= np.float32(max(float(inten.mean()), 1e-12))
+    out = as_f32((1.0 - contrast) + contrast * inten)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- sensor
+
+
+def sensor_to_dn(
+    electrons: F32,
+    spec: CameraSpec,
+    effects: Effects,
+    rng: np.random.Generator,
+    bright_roi: tuple[slice, slice] | None = None,
+) -> NDArray[np.uint8]:
+    """Electrons -> 8-bit DN: PRNU, blooming, shot and read noise, DSNU, black level, quantisation.
+
+    Works in place on ``electrons`` (the caller's scratch image). ``bright_roi`` bounds where pixels can
+    saturate (the stripe); None searches the whole image.
+    """
+    e = electrons
+    fw = np.float32(spec.full_well_e)
+    offset_map = None
+    if effects.fixed_pattern:
+        gain_map, offset_map = fixed_pattern(spec)
+        e *= gain_map
+    if effects.blooming:
+        roi = None
+        if bright_roi is None:
+            roi = roi_of(e, float(fw), 24)
+        elif bright_roi[0].stop - bright_roi[0].start > 0:
+            sub = roi_of(e[bright_roi], float(fw), 24)
+            if sub is not None:
+                r0, c0 = bright_roi[0].start, bright_roi[1].start
+                roi = (slice(sub[0].start + r0, sub[0].stop + r0), slice(sub[1].start + c0, sub[1].stop + c0))
+        if roi is not None:
+            excess = np.maximum(e[roi] - fw, 0.0)
+            spill = cv2.GaussianBlur(np.ascontiguousarray(excess), (0, 0), sigmaX=1.2, sigmaY=4.0)
+            e[roi] += np.float32(effects.bloom_fraction) * spill
+    np.minimum(e, np.float32(1.6) * fw, out=e)
+    if effects.shot_noise or effects.read_noise:
+        sd = np.maximum(e, 0.0) if effects.shot_noise else np.zeros_like(e)
+        if effects.read_noise:
+            sd += np.float32(spec.read_noise_e**2)
+        np.sqrt(sd, out=sd)
+        sd *= rng.standard_normal(e.shape, dtype=np.float32)
+        e += sd
+    e *= np.float32((255.0 - spec.black_level_dn) / spec.full_well_e)
+    if offset_map is not None:
+        e += offset_map  # includes the black level
+    else:
+        e += np.float32(spec.black_level_dn)
+    if effects.quantise:
+        np.rint(e, out=e)
+    np.clip(e, 0, 255, out=e)
+    return e.astype(np.uint8)

@@ -1,0 +1,747 @@
+"""Render what the rig sees: ``render_pair_at(world, cam2base, rig, rng)`` -> RenderedPair with exact truth.
+
+The laser stripe is rendered analytically: the laser fan is ray-cast into the world, the hit curve is
+sampled densely, every sample's light is computed from its surface (albedo, glints, subsurface scattering,
+secondary reflections), tested for visibility in each camera, projected with the true distorted camera
+model and splatted as a Gaussian spot whose width follows the sheet thickness, lens PSF and defocus at that
+depth. The scene under ambient light is ray-cast on a coarse pixel grid (boards per pixel, since their
+edges must be sharp) and interpolated. A sensor model turns electrons into 8-bit DN.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from simulators.optics.effects import GLUE_OPTICS, Effects
+from simulators.optics.imaging import (
+    F32,
+    TEXTURE_MM_PER_TEXEL,
+    as_f32,
+    full_rays,
+    grid_rays,
+    roi_of,
+    sample_texture,
+    sensor_to_dn,
+    speckle,
+    splat,
+    substrate_texture,
+    vignetting,
+)
+from simulators.optics.rig import Rig, default_rig
+from simulators.optics.scene import cast, occluded
+from simulators.optics.stripe import SectionTruth, Stripe, sample_stripe, section_truth
+from simulators.world import CalibrationBoard, World, board_texture
+from station.calibration.files import StereoCalibration
+from station.geometry import FloatArray, compose, invert, transform_points
+from station.measure.bead import bead_height_mm, bead_width_mm, cross_section_area_mm2
+
+AMBIENT_GRID_PX = 12
+BOARD_MM_PER_TEXEL = 0.03
+BACKGROUND_ALBEDO = 0.03
+CEILING_LIGHT_BASE = np.array([0.25, 0.35, 1.0]) / np.linalg.norm([0.25, 0.35, 1.0])
+TRUTH_KEYS = (
+    "glue",
+    "image_size",
+    "bead_present",
+    "bbox_left_px",
+    "bbox_right_px",
+    "keypoints_left_px",
+    "keypoints_right_px",
+    "keypoints_cam_mm",
+    "width_mm",
+    "height_mm",
+    "area_mm2",
+)
+
+
+@dataclass(frozen=True)
+class BoardView:
+    """Exact truth of a calibration board in one rendered pair."""
+
+    board_index: int
+    board2cam: FloatArray  # board frame -> left camera frame
+    corners_board_mm: FloatArray  # N x 3 (chessboard inner corners == ChArUco corner ids 0..N-1)
+    corners_left_px: FloatArray
+    corners_right_px: FloatArray
+    visible_left: NDArray[np.bool_]
+    visible_right: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class RenderedPair:
+    """One rendered stereo pair and everything true about it."""
+
+    left: NDArray[np.uint8]
+    right: NDArray[np.uint8]
+    truth: dict[str, Any]
+    stereo: StereoCalibration
+    cam2base: FloatArray = field(default_factory=lambda: np.eye(4))
+    visible_left: NDArray[np.bool_] | None = None  # per key point A..E: on the image and not occluded
+    visible_right: NDArray[np.bool_] | None = None
+    profile_cam_mm: FloatArray | None = None  # true stripe polyline D..E (left camera frame)
+    boards: tuple[BoardView, ...] = ()
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------- surface info
+
+
+@dataclass(frozen=True)
+class _Surface:
+    normals: FloatArray  # in the frame the points were given in
+    albedo: FloatArray
+    ks: FloatArray
+    shininess: FloatArray
+    fresnel: FloatArray
+    translucency: FloatArray
+    mfp_mm: FloatArray
+    thickness_mm: FloatArray
+
+
+def _surface_info(
+    world: World, frame2base: FloatArray, pts: FloatArray, obj: NDArray[np.int64], effects: Effects
+) -> _Surface:
+    n = len(pts)
+    normals = np.zeros((n, 3))
+    normals[:, 2] = -1.0
+    albedo = np.full(n, BACKGROUND_ALBEDO)
+    ks = np.zeros(n)
+    shin = np.full(n, 10.0)
+    fres = np.zeros(n)
+    transl = np.zeros(n)
+    mfp = np.full(n, 0.5)
+    thick = np.zeros(n)
+    for i, part in enumerate(world.parts):
+        sel = np.flatnonzero(obj == i)
+        if len(sel) == 0:
+            continue
+        f2p = compose(invert(part.part2base), frame2base)
+        q = transform_points(f2p, pts[sel])
+        nrm = part.normals(q[:, 0], q[:, 1])
+        normals[sel] = nrm @ invert(f2p)[:3, :3].T
+        b = part.bead_thickness(q[:, 0], q[:, 1])
+        thick[sel] = b
+        sub = part.substrate
+        tex = (
+            sample_texture(
+                substrate_texture(sub.texture_seed, sub.texture_contrast, sub.brushed), q[:, 0], q[:, 1]
+            )
+            if effects.texture
+            else np.ones(len(sel))
+        )
+        on = b > 0
+        albedo[sel] = np.where(on, 0.0, sub.albedo * tex)
+        ks[sel] = np.where(on, 0.0, sub.gloss)
+        shin[sel] = np.where(on, 1.0, 40.0)
+        if part.bead is not None:
+            g = GLUE_OPTICS[part.bead.glue]
+            albedo[sel] = np.where(on, g.albedo, albedo[sel])
+            ks[sel] = np.where(on, g.specular, ks[sel])
+            shin[sel] = np.where(on, g.shininess, shin[sel])
+            fres[sel] = np.where(on, g.fresnel, 0.0)
+            if part.bead.translucent:
+                transl[sel] = np.where(on, g.translucency, 0.0)
+                mfp[sel] = g.mean_free_path_mm
+    for j, board in enumerate(world.boards):
+        sel = np.flatnonzero(obj == len(world.parts) + j)
+        if len(sel) == 0:
+            continue
+        f2b = compose(invert(board.board2base), frame2base)
+        q = transform_points(f2b, pts[sel])
+        normals[sel] = -invert(f2b)[:3, 2]
+        albedo[sel] = _board_albedo(board, q[:, 0], q[:, 1])
+        ks[sel] = 0.02
+    return _Surface(normals, albedo, ks, shin, fres, transl, mfp, thick)
+
+
+def _board_tex(board: CalibrationBoard) -> tuple[F32, float]:
+    return board_texture(
+        board.kind,
+        board.squares_x,
+        board.squares_y,
+        board.square_mm,
+        board.marker_mm,
+        board.dictionary,
+        board.margin_mm,
+        BOARD_MM_PER_TEXEL,
+    )
+
+
+def _board_albedo(board: CalibrationBoard, x_mm: FloatArray, y_mm: FloatArray) -> FloatArray:
+    tex, margin = _board_tex(board)
+    mm_per_texel = board.square_mm / max(round(board.square_mm / BOARD_MM_PER_TEXEL), 4)
+    j = np.clip(np.rint((x_mm + margin) / mm_per_texel - 0.5).astype(np.int64), 0, tex.shape[1] - 1)
+    i = np.clip(np.rint((y_mm + margin) / mm_per_texel - 0.5).astype(np.int64), 0, tex.shape[0] - 1)
+    refl = tex[i, j].astype(np.float64)
+    out: FloatArray = board.albedo_black + (board.albedo_white - board.albedo_black) * refl
+    return out
+
+
+# ------------------------------------------------------------------------------------------ stripe light
+
+
+@dataclass(frozen=True)
+class _LightSamples:
+    """Light leaving stripe points, camera-independent parts (left camera frame)."""
+
+    pts: FloatArray
+    obj: NDArray[np.int64]
+    surf: _Surface
+    flux: FloatArray  # laser flux per sample (arbitrary units; G scales it to electrons)
+    laser_dirs: FloatArray
+    dist_laser_mm: FloatArray
+    # secondary reflections: where mirrored light lands and its flux
+    sec_pts: FloatArray
+    sec_obj: NDArray[np.int64]
+    sec_surf: _Surface | None
+    sec_flux: FloatArray
+    sec_spread_mm: FloatArray
+
+
+def _light_samples(
+    world: World, cam2base: FloatArray, rig: Rig, stripe: Stripe, effects: Effects
+) -> _LightSamples:
+    ok = np.isfinite(stripe.points_cam[:, 0]) & (stripe.obj >= 0)
+    th = stripe.theta_rad
+    dth = np.gradient(th) if len(th) > 1 else np.ones_like(th)
+    # dtheta of a sample: half the gaps to its neighbours
+    if len(th) > 1:
+        gaps = np.diff(th)
+        dth = 0.5 * (np.concatenate([[gaps[0]], gaps]) + np.concatenate([gaps, [gaps[-1]]]))
+    half = math.radians(rig.spec.laser.fan_angle_deg) / 2.0
+    power = 1.0 - rig.spec.laser.line_falloff * (th / half) ** 2
+    pts = stripe.points_cam[ok]
+    obj = stripe.obj[ok]
+    surf = _surface_info(world, cam2base, pts, obj, effects)
+    flux = (dth * power)[ok]
+    ldirs = stripe.laser_dirs_cam[ok]
+    dist_l = np.linalg.norm(pts - stripe.laser_origin_cam[None, :], axis=1)
+    sec_pts = np.zeros((0, 3))
+    sec_obj = np.zeros(0, np.int64)
+    sec_surf = None
+    sec_flux = np.zeros(0)
+    sec_spread = np.zeros(0)
+    if effects.secondary_reflections:
+        src = np.flatnonzero(surf.fresnel > 0)
+        if len(src):
+            nrm = surf.normals[src]
+            ldir = ldirs[src]
+            mirror = ldir - 2.0 * np.sum(ldir * nrm, axis=1, keepdims=True) * nrm
+            origin = pts[src] + 1e-3 * nrm
+            hits = cast(world, cam2base, origin, mirror)
+            good = np.isfinite(hits.t) & (hits.t > 0.05) & (hits.t < 80.0)
+            if np.any(good):
+                sec_pts = origin[good] + hits.t[good, None] * mirror[good]
+                sec_obj = hits.obj[good]
+                sec_surf = _surface_info(world, cam2base, sec_pts, sec_obj, effects)
+                sec_flux = flux[src][good] * surf.fresnel[src][good]
+                sec_spread = 0.12 + 0.03 * hits.t[good]
+    return _LightSamples(
+        pts, obj, surf, flux, ldirs, dist_l, sec_pts, sec_obj, sec_surf, sec_flux, sec_spread
+    )
+
+
+def _gain_e(rig: Rig, effects: Effects, side: str) -> float:
+    """Electrons per unit flux x BRDF such that a white Lambertian plane at stand-off peaks at the target."""
+    spec = rig.camera_spec(side)
+    f_px = spec.focal_px
+    r0 = rig.spec.geometry.camera_distance_mm
+    sheet_px = rig.spec.laser.sheet_waist_mm / 2.0 * f_px / r0
+    sigma_nom = math.hypot(sheet_px, spec.psf_sigma_px)
+    cos_v = math.cos(math.radians(rig.spec.geometry.camera_tilt_deg))
+    peak_e = effects.laser_peak_fullwell * spec.full_well_e
+    return peak_e * math.pi * f_px * math.sqrt(2 * math.pi) * sigma_nom / cos_v
+
+
+def _defocus_sigma_px(rig: Rig, side: str, depth_mm: FloatArray) -> FloatArray:
+    spec = rig.camera_spec(side)
+    f = spec.focal_mm
+    aperture = f / spec.f_number
+    df = spec.focus_distance_mm
+    d = np.maximum(depth_mm, f * 1.5)
+    blur_mm = aperture * f * np.abs(d - df) / (d * (df - f))
+    out: FloatArray = blur_mm / (spec.pixel_pitch_um * 1e-3) / 4.0
+    return out
+
+
+def _stripe_electrons(
+    world: World,
+    cam2base: FloatArray,
+    rig: Rig,
+    side: str,
+    light: _LightSamples,
+    effects: Effects,
+    exposure: float,
+    rng: np.random.Generator,
+) -> tuple[F32, tuple[slice, slice] | None]:
+    """The stripe's light in one camera (electrons) and the box it lies in."""
+    cam = rig.left if side == "left" else rig.right
+    spec = rig.camera_spec(side)
+    w, h = cam.image_size_px
+    cam2this = np.eye(4) if side == "left" else rig.cam2cam_r
+    eye = invert(cam2this)[:3, 3]
+    rot = cam2this[:3, :3]
+    g = _gain_e(rig, effects, side) * exposure
+    r0 = rig.spec.geometry.camera_distance_mm
+    spots_px: list[FloatArray] = []
+    spots_e: list[FloatArray] = []
+    spots_sigma: list[FloatArray] = []
+
+    def visible(
+        pts_cam: FloatArray, px: FloatArray, normals: FloatArray
+    ) -> tuple[NDArray[np.bool_], FloatArray, FloatArray]:
+        p_this = transform_points(cam2this, pts_cam)
+        n_this = normals @ rot.T
+        r = np.linalg.norm(p_this, axis=1)
+        v = -p_this / r[:, None]
+        cos_v = np.sum(n_this * v, axis=1)
+        vis = (p_this[:, 2] > 1.0) & (cos_v > 0) & cam.contains(np.nan_to_num(px, nan=-1e9), -8.0)
+        if effects.occlusion and np.any(vis):
+            idx = np.flatnonzero(vis)
+            vis[idx] = ~occluded(world, cam2base, pts_cam[idx], eye)
+        return vis, cos_v, r
+
+    pts = light.pts
+    if len(pts):
+        p_this = transform_points(cam2this, pts)
+        px = cam.project(p_this)
+        vis, cos_v, r = visible(pts, px, light.surf.normals)
+        s = light.surf
+        n_this = s.normals @ rot.T
+        l_this = light.laser_dirs @ rot.T
+        v = -p_this / r[:, None]
+        hvec = v - l_this
+        hvec /= np.linalg.norm(hvec, axis=1, keepdims=True)
+        ndoth = np.clip(np.sum(n_this * hvec, axis=1), 0.0, 1.0)
+        spec_term = (
+            s.ks * (s.shininess + 2) / (2 * np.pi) * ndoth**s.shininess if effects.specular_glints else 0.0
+        )
+        transl = s.translucency if effects.subsurface else np.zeros(len(pts))
+        diffuse = s.albedo / np.pi
+        base = g * light.flux * cos_v * (r0 / r) ** 2
+        e_surface = base * (diffuse * (1 - transl) + spec_term)
+        # Gaussian width: sheet thickness projected onto the image, lens PSF, defocus.
+        las = rig.spec.laser
+        waist = las.sheet_waist_mm * np.sqrt(
+            1 + ((light.dist_laser_mm - las.sheet_focus_mm) / las.rayleigh_mm) ** 2
+        )
+        plane_n = rig.laser2cam[:3, 1]
+        tau = np.cross(s.normals, plane_n[None, :])
+        tau /= np.maximum(np.linalg.norm(tau, axis=1, keepdims=True), 1e-12)
+        cross_dir = np.cross(s.normals, tau)
+        denom = cross_dir @ plane_n
+        cross_dir = cross_dir / np.where(np.abs(denom) < 0.05, np.sign(denom + 1e-12) * 0.05, denom)[:, None]
+        eps = 0.01
+        px2 = cam.project(transform_points(cam2this, pts + eps * cross_dir))
+        sheet_px = np.linalg.norm(px2 - px, axis=1) / eps * waist / 2.0
+        sig2: FloatArray = spec.psf_sigma_px**2 + (sheet_px**2 if effects.gaussian_stripe else 0.0 * sheet_px)
+        if effects.defocus:
+            sig2 = sig2 + _defocus_sigma_px(rig, side, p_this[:, 2]) ** 2
+        sigma = np.sqrt(sig2) if effects.gaussian_stripe else np.full(len(pts), 0.45)
+        spots_px.append(px[vis])
+        spots_e.append(e_surface[vis])
+        spots_sigma.append(sigma[vis])
+        # Subsurface scattering: light re-emerges from below the surface along the laser's path.
+        ss = np.flatnonzero(vis & (transl > 0))
+        if len(ss):
+            quant = -np.log(1.0 - (np.arange(4) + 0.5) / 4.0)
+            for qd in quant:
+                depth = np.minimum(qd * s.mfp_mm[ss], s.thickness_mm[ss])
+                inner = pts[ss] + (depth / 1.5)[:, None] * light.laser_dirs[ss]
+                ipx = cam.project(transform_points(cam2this, inner))
+                mm_to_px = rig.camera_spec(side).focal_px / np.maximum(p_this[ss, 2], 1.0)
+                isig = np.sqrt(sigma[ss] ** 2 + (0.5 * qd * s.mfp_mm[ss] * mm_to_px) ** 2)
+                spots_px.append(ipx)
+                spots_e.append(base[ss] * diffuse[ss] * transl[ss] / 4.0)
+                spots_sigma.append(isig)
+    if light.sec_surf is not None and len(light.sec_pts):
+        sp = light.sec_pts
+        spx = cam.project(transform_points(cam2this, sp))
+        svis, scos, sr = visible(sp, spx, light.sec_surf.normals)
+        e_sec = g * light.sec_flux * light.sec_surf.albedo / np.pi * scos * (r0 / sr) ** 2
+        mm_to_px = spec.focal_px / np.maximum(transform_points(cam2this, sp)[:, 2], 1.0)
+        ssig = np.sqrt(spec.psf_sigma_px**2 + (light.sec_spread_mm * mm_to_px) ** 2)
+        spots_px.append(spx[svis])
+        spots_e.append(e_sec[svis])
+        spots_sigma.append(ssig[svis])
+    if not spots_px:
+        return np.zeros((h, w), np.float32), None
+    img = splat((h, w), np.vstack(spots_px), np.concatenate(spots_e), np.concatenate(spots_sigma))
+    roi = roi_of(img, 1e-3 * spec.full_well_e, 6)
+    if roi is not None and effects.speckle and effects.speckle_contrast > 0:
+        shape = (roi[0].stop - roi[0].start, roi[1].stop - roi[1].start)
+        img[roi] *= speckle(rng, shape, effects.speckle_grain_px, effects.speckle_contrast)
+    return img, roi
+
+
+# ---------------------------------------------------------------------------------------------- ambient
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_maps(w: int, h: int, step: float) -> tuple[F32, F32]:
+    """remap() maps sampling a grid with nodes every ``step`` pixels at every pixel centre of a w x h image.
+
+    Pixel centre i of an image at 1/scale resolution sits at full-resolution position (i + 0.5) * scale - 0.5.
+    """
+    scale = AMBIENT_GRID_PX / step
+    gu, gv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    fu = ((gu + 0.5) * scale - 0.5) / AMBIENT_GRID_PX
+    fv = ((gv + 0.5) * scale - 0.5) / AMBIENT_GRID_PX
+    return fu.astype(np.float32), fv.astype(np.float32)
+
+
+def _uneven(rng: np.random.Generator, shape: tuple[int, int], strength: float) -> FloatArray:
+    gh, gw = shape
+    y, x = np.mgrid[0:gh, 0:gw]
+    xn, yn = x / max(gw - 1, 1) - 0.5, y / max(gh - 1, 1) - 0.5
+    ang = rng.uniform(0, 2 * np.pi)
+    field = 1.0 + strength * rng.uniform(0.2, 1.0) * (np.cos(ang) * xn + np.sin(ang) * yn) * 1.6
+    for _ in range(int(rng.integers(0, 3))):
+        cx, cy = rng.uniform(-0.6, 0.6, size=2)
+        s = rng.uniform(0.1, 0.35)
+        field = field + strength * rng.uniform(0.3, 1.5) * np.exp(
+            -((xn - cx) ** 2 + (yn - cy) ** 2) / (2 * s * s)
+        )
+    out: FloatArray = np.maximum(field, 0.05)
+    return out
+
+
+def _ambient_electrons(
+    world: World,
+    cam2base: FloatArray,
+    rig: Rig,
+    side: str,
+    effects: Effects,
+    level_e: float,
+    rng: np.random.Generator,
+) -> F32:
+    cam = rig.left if side == "left" else rig.right
+    spec = rig.camera_spec(side)
+    w, h = cam.image_size_px
+    cam2this = np.eye(4) if side == "left" else rig.cam2cam_r
+    this2base = compose(cam2base, invert(cam2this))
+    step = AMBIENT_GRID_PX
+    _, rays = grid_rays(cam, step)
+    gw = len(np.arange(0, w + step, step))
+    gh = len(np.arange(0, h + step, step))
+    origins = np.zeros_like(rays)
+    hits = cast(world, this2base, origins, rays, precise=False)
+    t = np.where(np.isfinite(hits.t), hits.t, 5000.0)
+    pts = rays * t[:, None]
+    obj = np.where(np.isfinite(hits.t), hits.obj, -1)
+    # shading of parts (boards are drawn per pixel below)
+    part_obj = np.where(obj < len(world.parts), obj, -1)
+    surf = _surface_info(world, this2base, pts, part_obj, effects.model_copy(update={"texture": False}))
+    light_dir = invert(this2base)[:3, :3] @ CEILING_LIGHT_BASE
+    shade = 0.45 + 0.55 * np.clip(surf.normals @ light_dir, 0.0, 1.0)
+    glossy = surf.ks * (np.clip(-(surf.normals * rays).sum(axis=1), 0, 1) ** 8)
+    value = (surf.albedo * shade + glossy) * (part_obj >= 0) + BACKGROUND_ALBEDO * (part_obj < 0)
+    field = _uneven(rng, (gh, gw), effects.ambient_unevenness).ravel()
+    grid_val = (value * field).reshape(gh, gw).astype(np.float32)
+    # Ambient light is smooth and the substrate texture has 0.12 mm texels (about 2 px): build it at half
+    # resolution and enlarge once at the end.
+    hw, hh = (w + 1) // 2, (h + 1) // 2
+    mx, my = _grid_maps(hw, hh, step / 2)
+    amb = as_f32(cv2.remap(grid_val, mx, my, cv2.INTER_LINEAR))
+    if effects.texture and world.parts and np.any(part_obj >= 0):
+        # Texture of the part most of the grid sees, looked up per pixel at interpolated part coordinates.
+        counts = np.bincount(part_obj[part_obj >= 0], minlength=len(world.parts))
+        pi = int(np.argmax(counts))
+        part = world.parts[pi]
+        q = transform_points(compose(invert(part.part2base), this2base), pts)
+        sub_mask = ((part_obj == pi) & (surf.thickness_mm <= 0)).astype(np.float32)
+        tex = substrate_texture(
+            part.substrate.texture_seed, part.substrate.texture_contrast, part.substrate.brushed
+        )
+        n_tex = tex.shape[0]
+        tu = np.mod(q[:, 0] / TEXTURE_MM_PER_TEXEL, n_tex).reshape(gh, gw).astype(np.float32)
+        tv = np.mod(q[:, 1] / TEXTURE_MM_PER_TEXEL, n_tex).reshape(gh, gw).astype(np.float32)
+        # unwrap so that interpolation between grid nodes never jumps across the tile seam
+        tu = np.unwrap(np.unwrap(tu, period=n_tex, axis=1), period=n_tex, axis=0).astype(np.float32)
+        tv = np.unwrap(np.unwrap(tv, period=n_tex, axis=1), period=n_tex, axis=0).astype(np.float32)
+        fu = as_f32(np.mod(as_f32(cv2.remap(tu, mx, my, cv2.INTER_LINEAR)), n_tex))
+        fv = as_f32(np.mod(as_f32(cv2.remap(tv, mx, my, cv2.INTER_LINEAR)), n_tex))
+        tex_half = as_f32(cv2.remap(tex, fu, fv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
+        mask_half = as_f32(cv2.remap(sub_mask.reshape(gh, gw), mx, my, cv2.INTER_LINEAR))
+        amb = as_f32(amb * (1.0 + mask_half * (tex_half - 1.0)))
+    depth = float(np.median(pts[part_obj >= 0, 2])) if np.any(part_obj >= 0) else spec.focus_distance_mm
+    sig2 = spec.psf_sigma_px**2
+    if effects.defocus:
+        sig2 += float(_defocus_sigma_px(rig, side, np.array([depth]))[0]) ** 2
+    if math.sqrt(sig2) / 2 > 0.3:
+        amb = as_f32(cv2.GaussianBlur(amb, (0, 0), math.sqrt(sig2) / 2))
+    amb = as_f32(amb * np.float32(level_e))
+    full = as_f32(cv2.resize(amb, (w, h), interpolation=cv2.INTER_LINEAR))
+    if world.boards:
+        full = _draw_boards(
+            world, cam2base, rig, side, full, t.reshape(gh, gw), light_dir, rng, effects, level_e
+        )
+    out: F32 = full.astype(np.float32, copy=False)
+    return out
+
+
+def _draw_boards(
+    world: World,
+    cam2base: FloatArray,
+    rig: Rig,
+    side: str,
+    amb: F32,
+    grid_t: FloatArray,
+    light_dir: FloatArray,
+    rng: np.random.Generator,
+    effects: Effects,
+    level_e: float,
+) -> F32:
+    """Boards per pixel (sharp edges): exact ray-plane hits, depth-tested against the ambient grid."""
+    cam = rig.left if side == "left" else rig.right
+    w, h = cam.image_size_px
+    cam2this = np.eye(4) if side == "left" else rig.cam2cam_r
+    this2base = compose(cam2base, invert(cam2this))
+    rays = full_rays(cam)
+    mx, my = _grid_maps(w, h, AMBIENT_GRID_PX)
+    t_parts = cv2.remap(grid_t.astype(np.float32), mx, my, cv2.INTER_LINEAR)
+    out = amb.copy()
+    for board in world.boards:
+        this2board = compose(invert(board.board2base), this2base)
+        r = this2board[:3, :3].astype(np.float32)
+        o = this2board[:3, 3].astype(np.float32)
+        dz = rays @ r[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -o[2] / dz
+        bx = o[0] + t * (rays @ r[0])
+        by = o[1] + t * (rays @ r[1])
+        tex, margin = _board_tex(board)
+        mm_per_texel = board.square_mm / max(round(board.square_mm / BOARD_MM_PER_TEXEL), 4)
+        # Prefilter to the pixel footprint (about 2 texels) so the sampled edges do not alias.
+        tex_f = _prefiltered(board)
+        mu = ((bx + margin) / mm_per_texel - 0.5).astype(np.float32)
+        mv = ((by + margin) / mm_per_texel - 0.5).astype(np.float32)
+        refl = cv2.remap(tex_f, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        on = (t > 0) & (refl >= 0) & (t < t_parts)
+        albedo = board.albedo_black + (board.albedo_white - board.albedo_black) * np.clip(refl, 0, 1)
+        normal = -invert(this2board)[:3, 2]
+        shade = 0.45 + 0.55 * max(float(normal @ light_dir), 0.0)
+        field = cv2.resize(
+            _uneven(rng, (8, 10), 0.3 * effects.ambient_unevenness).astype(np.float32),
+            (w, h),
+            interpolation=cv2.INTER_LINEAR,
+        )
+        lit = albedo * shade * field * np.float32(level_e)
+        spec = rig.camera_spec(side)
+        sigma = spec.psf_sigma_px
+        if effects.defocus:
+            depth = float(np.median(t[on] * rays[..., 2][on])) if np.any(on) else spec.focus_distance_mm
+            sigma = math.hypot(sigma, float(_defocus_sigma_px(rig, side, np.array([depth]))[0]))
+        lit = as_f32(cv2.GaussianBlur(lit.astype(np.float32), (0, 0), sigma))
+        cover = as_f32(cv2.GaussianBlur(on.astype(np.float32), (0, 0), sigma))
+        out = as_f32(lit + (1.0 - cover) * out)
+        del tex
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _prefiltered_cached(key: tuple[str, int, int, float, float, str, float]) -> F32:
+    kind, sx, sy, sq, mk, dic, margin = key
+    tex, _ = board_texture(kind, sx, sy, sq, mk, dic, margin, BOARD_MM_PER_TEXEL)
+    return as_f32(cv2.GaussianBlur(tex, (0, 0), 1.0))
+
+
+def _prefiltered(board: CalibrationBoard) -> F32:
+    return _prefiltered_cached(
+        (
+            board.kind,
+            board.squares_x,
+            board.squares_y,
+            board.square_mm,
+            board.marker_mm,
+            board.dictionary,
+            board.margin_mm,
+        )
+    )
+
+
+# ----------------------------------------------------------------------------------------------- truth
+
+
+def _bbox(px: FloatArray, pad: float, size: tuple[int, int]) -> list[float]:
+    w, h = size
+    x1 = float(np.clip(np.min(px[:, 0]) - pad, 0, w - 1))
+    y1 = float(np.clip(np.min(px[:, 1]) - pad, 0, h - 1))
+    x2 = float(np.clip(np.max(px[:, 0]) + pad, 0, w - 1))
+    y2 = float(np.clip(np.max(px[:, 1]) + pad, 0, h - 1))
+    return [x1, y1, x2, y2]
+
+
+def truth_dict(rig: Rig, world: World, section: SectionTruth | None) -> dict[str, Any]:
+    """Ground truth in the DESIGN.md 6 format (exactly its keys)."""
+    size = list(rig.left.image_size_px)
+    glue = next((p.bead.glue for p in world.parts if p.bead is not None), None)
+    if section is None:
+        return {
+            "glue": glue,
+            "image_size": size,
+            "bead_present": False,
+            "bbox_left_px": None,
+            "bbox_right_px": None,
+            "keypoints_left_px": None,
+            "keypoints_right_px": None,
+            "keypoints_cam_mm": None,
+            "width_mm": 0.0,
+            "height_mm": 0.0,
+            "area_mm2": 0.0,
+        }
+    part = world.parts[section.part_index]
+    glue = part.bead.glue if part.bead is not None else glue
+    kp = section.keypoints_cam_mm
+    st = rig.stereo_rig
+    kl, kr = st.project(kp)
+    pl, pr = st.project(section.profile_cam_mm)
+    # the bead region: the stripe from D to E, padded by the stripe's half-width (about 3 sigma)
+    pad = 4.0
+    return {
+        "glue": glue,
+        "image_size": size,
+        "bead_present": True,
+        "bbox_left_px": _bbox(pl, pad, rig.left.image_size_px),
+        "bbox_right_px": _bbox(pr, pad, rig.right.image_size_px),
+        "keypoints_left_px": kl.tolist(),
+        "keypoints_right_px": kr.tolist(),
+        "keypoints_cam_mm": kp.tolist(),
+        "width_mm": bead_width_mm(kp),
+        "height_mm": bead_height_mm(kp),
+        "area_mm2": cross_section_area_mm2(kp, section.profile_cam_mm),
+    }
+
+
+def _keypoint_visibility(
+    world: World, cam2base: FloatArray, rig: Rig, kp: FloatArray
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    out = []
+    for side in ("left", "right"):
+        cam = rig.left if side == "left" else rig.right
+        cam2this = np.eye(4) if side == "left" else rig.cam2cam_r
+        p = transform_points(cam2this, kp)
+        px = cam.project(p)
+        eye = invert(cam2this)[:3, 3]
+        # lift slightly off the surface towards the camera so the point does not occlude itself
+        towards = eye[None, :] - kp
+        towards /= np.linalg.norm(towards, axis=1, keepdims=True)
+        vis = cam.contains(px) & (p[:, 2] > 0) & ~occluded(world, cam2base, kp + 1e-4 * towards, eye)
+        out.append(vis)
+    return out[0], out[1]
+
+
+def _board_views(world: World, cam2base: FloatArray, rig: Rig) -> tuple[BoardView, ...]:
+    views = []
+    st = rig.stereo_rig
+    for j, board in enumerate(world.boards):
+        board2cam = compose(invert(cam2base), board.board2base)
+        corners = board.inner_corners_mm()
+        pc = transform_points(board2cam, corners)
+        pl, pr = st.project(pc)
+        normal_cam = board2cam[:3, 2]
+        facing_l = float(normal_cam @ board2cam[:3, 3]) > 0
+        pr_cam = transform_points(rig.cam2cam_r, pc)
+        facing_r = float((rig.cam2cam_r[:3, :3] @ normal_cam) @ pr_cam.mean(axis=0)) > 0
+        views.append(
+            BoardView(
+                j,
+                board2cam,
+                corners,
+                pl,
+                pr,
+                rig.left.contains(pl) & (pc[:, 2] > 0) & facing_l,
+                rig.right.contains(pr) & (pr_cam[:, 2] > 0) & facing_r,
+            )
+        )
+    return tuple(views)
+
+
+# ------------------------------------------------------------------------------------------------ entry
+
+
+def render_pair_at(
+    world: World,
+    cam2base: FloatArray,
+    rig: Rig | None = None,
+    rng: np.random.Generator | int | None = None,
+    *,
+    effects: Effects | None = None,
+    laser_on: bool = True,
+    ambient_fullwell: float | None = None,
+) -> RenderedPair:
+    """Render the pair the rig sees with its left camera at ``cam2base`` (laser fixed to the rig).
+
+    ``ambient_fullwell`` fixes the mean scene illumination (fraction of full well; calibration images want
+    about 0.5 with the laser off); None draws it from ``effects.ambient_fullwell``.
+    """
+    rig = rig or default_rig()
+    eff = effects if effects is not None else Effects()
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    cam2base = np.asarray(cam2base, dtype=np.float64).reshape(4, 4)
+    exposure = float(np.exp(gen.normal(0.0, eff.exposure_jitter))) if eff.exposure_jitter > 0 else 1.0
+    section = None
+    light = None
+    if laser_on and world.parts:
+        stripe = sample_stripe(world, cam2base, rig)
+        section = section_truth(world, cam2base, rig, stripe)
+        light = _light_samples(world, cam2base, rig, stripe, eff)
+    if ambient_fullwell is not None:
+        level = ambient_fullwell
+    else:
+        lo, hi = eff.ambient_fullwell
+        level = (
+            float(np.exp(gen.uniform(math.log(max(lo, 1e-6)), math.log(max(hi, 1e-6)))))
+            if eff.ambient
+            else 0.0
+        )
+    images = []
+    for side in ("left", "right"):
+        spec = rig.camera_spec(side)
+        cam = rig.left if side == "left" else rig.right
+        w, h = cam.image_size_px
+        e = np.zeros((h, w), np.float32)
+        bright: tuple[slice, slice] | None = (slice(0, 0), slice(0, 0))
+        if level > 0:
+            e += _ambient_electrons(world, cam2base, rig, side, eff, level * spec.full_well_e, gen)
+            if level > 0.3 or world.boards:
+                bright = None  # bright scenes may saturate anywhere
+        if light is not None:
+            stripe_e, stripe_roi = _stripe_electrons(world, cam2base, rig, side, light, eff, exposure, gen)
+            e += stripe_e
+            if bright is not None:
+                bright = stripe_roi if stripe_roi is not None else bright
+        if eff.vignetting:
+            e *= vignetting(cam)
+        images.append(sensor_to_dn(e, spec, eff, gen, bright))
+    truth = truth_dict(rig, world, section)
+    vis_l = vis_r = None
+    profile = None
+    if section is not None:
+        vis_l, vis_r = _keypoint_visibility(world, cam2base, rig, section.keypoints_cam_mm)
+        profile = section.profile_cam_mm
+    meta: dict[str, Any] = {
+        "exposure": exposure,
+        "ambient_fullwell": level,
+        "continuous_left": None if section is None else section.continuous_left,
+        "continuous_right": None if section is None else section.continuous_right,
+    }
+    return RenderedPair(
+        left=images[0],
+        right=images[1],
+        truth=truth,
+        stereo=rig.stereo,
+        cam2base=cam2base,
+        visible_left=vis_l,
+        visible_right=vis_r,
+        profile_cam_mm=profile,
+        boards=_board_views(world, cam2base, rig),
+        meta=meta,
+    )

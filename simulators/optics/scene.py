@@ -1,0 +1,190 @@
+"""Vectorised ray casting against the world: parts (height fields) and calibration boards (planes).
+
+Rays are given in one common frame (usually a camera frame) together with ``frame2base``; each object is
+intersected in its own frame. Hits are found by marching a bracket between the top of the bead layer and the
+substrate, then bisecting it, so the hit is exact to ~1e-12 mm, which the ground truth relies on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from simulators.world import CalibrationBoard, Part, World
+from station.geometry import FloatArray, compose, invert
+
+MARCH_STEPS = 28
+BISECT_ITERS = 14
+FALSI_ITERS = 5
+
+
+@dataclass(frozen=True)
+class Hits:
+    """First hits of N rays: parameter t (inf = none), object index (-1 none; parts first, then boards)."""
+
+    t: FloatArray
+    obj: NDArray[np.int64]
+
+
+def _to_frame(a2b: FloatArray, o: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r = a2b[:3, :3]
+    return o @ r.T + a2b[:3, 3], d @ r.T
+
+
+def _surface_gap(part: Part, pts: FloatArray) -> FloatArray:
+    z, _ = part.surface_z(pts[..., 0], pts[..., 1])
+    out: FloatArray = pts[..., 2] - z
+    return out
+
+
+def hit_part(
+    part: Part,
+    o: FloatArray,
+    d: FloatArray,
+    *,
+    steps: int = MARCH_STEPS,
+    iters: int = BISECT_ITERS,
+    precise: bool = True,
+) -> FloatArray:
+    """First-hit t of rays (part frame) with the part's surface (substrate + bead); inf where none.
+
+    Rays whose whole bracket stays farther from the seam than the bead can reach hit the bare substrate
+    and skip the march.
+    """
+    t_sub = part.substrate.intersect(o, d)
+    hmax = part.max_bead_height_mm()
+    finite = np.isfinite(t_sub)
+    out = np.full(len(o), np.inf)
+    if not np.any(finite):
+        return out
+    out[finite] = t_sub[finite]
+    if hmax <= 0.0:
+        return out
+    idx = np.flatnonzero(finite)
+    oo, dd, ts = o[idx], d[idx], t_sub[idx]
+    rate = np.maximum(-dd[:, 2], 0.08)
+    t_top = np.maximum(ts - 1.25 * (hmax + 0.1) / rate - 0.2, 0.0)
+    p_sub = oo + ts[:, None] * dd
+    travel = (ts - t_top) * np.linalg.norm(dd[:, :2], axis=1)
+    near = part.material_margin_mm(p_sub[:, 0], p_sub[:, 1]) - travel < 0.05
+    if not np.any(near):
+        return out
+    idx, oo, dd, ts, t_top = idx[near], oo[near], dd[near], ts[near], t_top[near]
+    frac = np.linspace(0.0, 1.0, steps)
+    tt = t_top[:, None] + (ts - t_top)[:, None] * frac[None, :]
+    pts = oo[:, None, :] + tt[..., None] * dd[:, None, :]
+    below = _surface_gap(part, pts) <= 0.0
+    below[:, -1] = True  # the substrate hit bounds the search
+    k = np.argmax(below, axis=1)
+    rows = np.arange(len(idx))
+    hi = tt[rows, k]
+    lo = np.where(k > 0, tt[rows, np.maximum(k - 1, 0)], hi)
+    active = k > 0
+    if np.any(active):
+        lo_a, hi_a = lo[active], hi[active]
+        oa, da = oo[active], dd[active]
+        for _ in range(iters):
+            mid = 0.5 * (lo_a + hi_a)
+            g = _surface_gap(part, oa + mid[:, None] * da)
+            inside = g <= 0.0
+            hi_a = np.where(inside, mid, hi_a)
+            lo_a = np.where(inside, lo_a, mid)
+        if precise:
+            # Illinois regula falsi on the (now tiny, nearly linear) bracket: ~1e-12 mm in a few steps.
+            g_lo = _surface_gap(part, oa + lo_a[:, None] * da)
+            g_hi = _surface_gap(part, oa + hi_a[:, None] * da)
+            side = np.zeros(len(lo_a), dtype=np.int8)
+            for _ in range(FALSI_ITERS):
+                denom = g_lo - g_hi
+                x = np.where(
+                    denom > 0,
+                    lo_a + (hi_a - lo_a) * g_lo / np.where(denom > 0, denom, 1.0),
+                    0.5 * (lo_a + hi_a),
+                )
+                x = np.clip(x, lo_a, hi_a)
+                g = _surface_gap(part, oa + x[:, None] * da)
+                inside = g <= 0.0
+                hi_a = np.where(inside, x, hi_a)
+                g_hi = np.where(inside, g, np.where(side == 1, 0.5 * g_hi, g_hi))
+                lo_a = np.where(inside, lo_a, x)
+                g_lo = np.where(inside, np.where(side == -1, 0.5 * g_lo, g_lo), g)
+                side = np.where(inside, 1, -1).astype(np.int8)
+        hi[active] = hi_a
+    out[idx] = hi
+    return out
+
+
+def hit_board(board: CalibrationBoard, o: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """t of rays (board frame) with the board rectangle (incl. margin), and the hit's board (x, y)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -o[:, 2] / d[:, 2]
+    xy = o[:, :2] + t[:, None] * d[:, :2]
+    w, h = board.size_mm
+    m = board.margin_mm
+    inside = (xy[:, 0] >= -m) & (xy[:, 0] <= w + m) & (xy[:, 1] >= -m) & (xy[:, 1] <= h + m)
+    ok = np.isfinite(t) & (t > 0) & inside
+    return np.where(ok, t, np.inf), xy
+
+
+def cast(world: World, frame2base: FloatArray, o: FloatArray, d: FloatArray, *, precise: bool = True) -> Hits:
+    """First hits of rays (origins o, unit directions d, in the frame given by frame2base).
+
+    ``precise=False`` (ambient light) uses a coarser march and fewer bisections (~1e-3 mm).
+    """
+    n = len(o)
+    best_t = np.full(n, np.inf)
+    best_obj = np.full(n, -1, dtype=np.int64)
+    for i, part in enumerate(world.parts):
+        oo, dd = _to_frame(compose(invert(part.part2base), frame2base), o, d)
+        t = hit_part(part, oo, dd) if precise else hit_part(part, oo, dd, steps=10, iters=7, precise=False)
+        better = t < best_t
+        best_t = np.where(better, t, best_t)
+        best_obj = np.where(better, i, best_obj)
+    for j, board in enumerate(world.boards):
+        oo, dd = _to_frame(compose(invert(board.board2base), frame2base), o, d)
+        t, _ = hit_board(board, oo, dd)
+        better = t < best_t
+        best_t = np.where(better, t, best_t)
+        best_obj = np.where(better, len(world.parts) + j, best_obj)
+    return Hits(best_t, best_obj)
+
+
+def occluded(world: World, frame2base: FloatArray, pts: FloatArray, eye: FloatArray) -> NDArray[np.bool_]:
+    """True where the segment from each point (on a surface) towards ``eye`` is blocked by a part or board.
+
+    Parts are tested by marching the segment through the bead layer (the only place a height field can rise
+    above the point's line of sight); boards by an exact plane test.
+    """
+    n = len(pts)
+    blocked = np.zeros(n, dtype=bool)
+    if n == 0:
+        return blocked
+    vec = eye[None, :] - pts
+    dist = np.linalg.norm(vec, axis=1)
+    d = vec / dist[:, None]
+    for part in world.parts:
+        oo, dd = _to_frame(compose(invert(part.part2base), frame2base), pts, d)
+        hmax = part.max_bead_height_mm()
+        if hmax <= 0:
+            continue
+        rise = np.maximum(dd[:, 2], 0.03)
+        sub_here = part.substrate.height_mm(oo[:, 0], oo[:, 1])
+        t_exit = np.minimum((hmax + 0.1 - (oo[:, 2] - sub_here)) / rise + 0.5, dist)
+        t_exit = np.maximum(t_exit, 0.02)
+        travel = t_exit * np.linalg.norm(dd[:, :2], axis=1)
+        near = part.material_margin_mm(oo[:, 0], oo[:, 1]) - travel < 0.05
+        if not np.any(near):
+            continue
+        sel = np.flatnonzero(near)
+        frac = np.linspace(0.0, 1.0, 33)[1:]
+        tt = 1e-3 + t_exit[sel, None] * frac[None, :]
+        p = oo[sel, None, :] + tt[..., None] * dd[sel, None, :]
+        gap = _surface_gap(part, p)
+        blocked[sel] |= np.any(gap < -1e-6, axis=1)
+    for board in world.boards:
+        oo, dd = _to_frame(compose(invert(board.board2base), frame2base), pts, d)
+        t, _ = hit_board(board, oo, dd)
+        blocked |= (t > 1e-3) & (t < dist - 1e-3)
+    return blocked

@@ -1,0 +1,295 @@
+"""The paper's Tables 1-3 on freshly rendered sections: MAE, MRE and time per measurement, per glue and method.
+
+Each section is rendered by the optics simulator (``simulators.optics``) with a seed derived from the
+bench seed, measured by every method, and compared with the renderer's exact ground truth. Methods:
+
+- ``ours``: cascade + the paper's refinement + key points, width, height and area from the stripe geometry;
+- ``refined``: the paper's method (cascade + section 3.3 refinement + triangulation);
+- ``cascade``: the cascade's key points triangulated as they are (the ablation);
+- ``full-stripe``: the full-stripe reconstruction in the manner of Mao et al. (no detector).
+
+Repeatability re-renders the same bead (same world and pose) with fresh noise and reports the pooled
+standard deviation; %GRR = 6 sigma / (USL - LSL) for a +/- 1 mm tolerance. MT is the median wall time of
+one stereo pair through the method, on one thread (cv2 and onnxruntime pinned to one).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from station.calibration.files import StereoCalibration
+from station.errors import ConfigError
+from station.measure.pipeline import BeadMeasurer, Detector, PipelineSettings, SectionResult
+
+METHODS = ("ours", "refined", "cascade", "full-stripe")
+GLUES = ("white", "blue", "black")
+METRICS = ("width", "height")
+TOLERANCE_MM = 1.0  # +/- 1 mm: the %GRR reference band
+
+# The paper's own figures (its abstract: over its three glue colours), beside ours in every table.
+PAPER = {"mae_mm": (0.67, 0.99), "mre_pct": (6.7, 9.7), "mt_ms": (106.0, 117.0)}
+
+
+@dataclass
+class _Sample:
+    glue: str
+    truth: dict[str, Any]
+    results: dict[str, SectionResult] = field(default_factory=dict)
+    times_ms: dict[str, float] = field(default_factory=dict)
+
+
+def machine_info() -> dict[str, Any]:
+    """What the figures were measured on."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import cv2
+
+    versions = {"python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__}
+    try:
+        import onnxruntime
+
+        versions["onnxruntime"] = onnxruntime.__version__
+    except ImportError:  # pragma: no cover - onnxruntime is a runtime dependency
+        pass
+    return {"cpu": model, "logical_cpus": os.cpu_count(), "threads": 1, **versions}
+
+
+def make_detector(model_dir: str | None, *, fallback_sigma_px: float, seed: int) -> tuple[Any, str]:
+    """The cascade from ``model_dir`` (or the shipped models); without models, the perturbed-truth stand-in.
+
+    Returns (detector, description). The stand-in is said so in every output: its figures show the
+    measurement stages, not the product.
+    """
+    from station.measure.mtcnn import Cascade, default_model_dir
+
+    path = Path(model_dir) if model_dir else default_model_dir()
+    if all((path / f"{n}.onnx").is_file() for n in ("pnet", "rnet", "onet")):
+        return Cascade(path, intra_op_threads=1), f"mtcnn:{path}"
+    if model_dir:
+        raise ConfigError(f"{path}: no pnet.onnx, rnet.onnx and onet.onnx there (the cascade's model folder)")
+    from station.bench.synthetic import PerturbedTruthDetector
+
+    return PerturbedTruthDetector(sigma_px=fallback_sigma_px, seed=seed), (
+        f"perturbed-truth(sigma={fallback_sigma_px} px; no cascade models found)"
+    )
+
+
+def _measure(method: str, measurer: dict[str, BeadMeasurer], calib: StereoCalibration, left: Any, right: Any) -> SectionResult:
+    if method == "full-stripe":
+        from station.measure.baselines.full_stripe import measure_full_stripe
+
+        return measure_full_stripe(left, right, calib)
+    return measurer[method].measure(left, right)
+
+
+def _prime(detector: Any, pair: Any) -> None:
+    prime = getattr(detector, "prime", None)
+    if prime is not None and pair.truth.get("keypoints_left_px") is not None:
+        prime(pair.left, pair.truth["keypoints_left_px"], pair.truth["bbox_left_px"])
+        prime(pair.right, pair.truth["keypoints_right_px"], pair.truth["bbox_right_px"])
+
+
+def run_accuracy(
+    n: int,
+    seed: int,
+    *,
+    glues: Sequence[str] = GLUES,
+    methods: Sequence[str] = METHODS,
+    calibration: str = "true",
+    stereo_file: str | None = None,
+    model_dir: str | None = None,
+    repeats: int = 3,
+    repeat_sections: int = 5,
+    fallback_sigma_px: float = 1.5,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Render ``n`` sections (glues in turn), measure them with every method, and tabulate."""
+    import cv2
+
+    from simulators.optics import SectionConfig, pair_seed, random_section_scene, render_pair_at, render_random_section
+
+    cv2.setNumThreads(1)
+    for m in methods:
+        if m not in METHODS:
+            raise ConfigError(f"unknown method {m!r}; expected some of {', '.join(METHODS)}")
+    for g in glues:
+        if g not in GLUES:
+            raise ConfigError(f"unknown glue {g!r}; expected some of {', '.join(GLUES)}")
+    estimated: StereoCalibration | None = None
+    if calibration == "estimated":
+        if not stereo_file:
+            raise ConfigError(
+                "--calibration estimated needs --stereo FILE: a stereo.yaml estimated from rendered board "
+                "images (station calibrate stereo), measured against the true rig's images"
+            )
+        from station.calibration.files import load_stereo
+
+        estimated = load_stereo(stereo_file)
+    elif calibration != "true":
+        raise ConfigError(f"--calibration must be 'true' or 'estimated', got {calibration!r}")
+    detector, detector_name = make_detector(model_dir, fallback_sigma_px=fallback_sigma_px, seed=seed)
+    samples: list[_Sample] = []
+    skipped = 0
+    measurers: dict[int, dict[str, BeadMeasurer]] = {}
+
+    def measurers_for(calib: StereoCalibration) -> dict[str, BeadMeasurer]:
+        key = id(calib) if estimated is None else 0
+        if key not in measurers:
+            measurers.clear()
+            measurers[key] = {
+                m: BeadMeasurer(calib, detector, PipelineSettings(method=m))
+                for m in methods
+                if m != "full-stripe"
+            }
+        return measurers[key]
+
+    t_start = time.perf_counter()
+    for i in range(n):
+        glue = glues[i % len(glues)]
+        pair = render_random_section(pair_seed(seed, i), glue=glue, bead_present=True)
+        if not pair.truth.get("bead_present") or pair.truth.get("width_mm") is None:
+            skipped += 1
+            continue
+        calib = estimated if estimated is not None else pair.stereo
+        sample = _Sample(glue, pair.truth)
+        meas = measurers_for(calib)
+        for m in methods:
+            _prime(detector, pair)
+            t0 = time.perf_counter()
+            res = _measure(m, meas, calib, pair.left, pair.right)
+            sample.times_ms[m] = 1e3 * (time.perf_counter() - t0)
+            sample.results[m] = res
+        samples.append(sample)
+        if progress is not None and (i + 1) % max(1, n // 20) == 0:
+            progress(f"{i + 1}/{n} sections ({time.perf_counter() - t_start:.0f} s)")
+
+    # --- repeatability: the same bead, fresh noise
+    repeat: dict[tuple[str, str, str], list[float]] = {}
+    cfg = SectionConfig()
+    for j in range(repeat_sections * len(glues) if repeats >= 2 else 0):
+        glue = glues[j % len(glues)]
+        sec_seed = pair_seed(seed, n + j)
+        world, cam2base, rig, _, _ = random_section_scene(sec_seed, glue=glue, bead_present=True, config=cfg)
+        values: dict[tuple[str, str], list[float]] = {}
+        for k in range(repeats):
+            pair = render_pair_at(world, cam2base, rig, np.random.default_rng([sec_seed, k + 1]), effects=cfg.effects)
+            if not pair.truth.get("bead_present") or pair.truth.get("width_mm") is None:
+                break
+            calib = estimated if estimated is not None else pair.stereo
+            meas = measurers_for(calib)
+            for m in methods:
+                _prime(detector, pair)
+                res = _measure(m, meas, calib, pair.left, pair.right)
+                if res.detected and res.width_mm is not None and res.height_mm is not None:
+                    values.setdefault((m, "width"), []).append(res.width_mm)
+                    values.setdefault((m, "height"), []).append(res.height_mm)
+        for (m, metric), v in values.items():
+            if len(v) >= 2:
+                repeat.setdefault((glue, m, metric), []).append(float(np.var(v, ddof=1)))
+    if progress is not None:
+        progress(f"done in {time.perf_counter() - t_start:.0f} s")
+    rows = tabulate(samples, methods, glues, repeat)
+    return {
+        "machine": machine_info(),
+        "detector": detector_name,
+        "calibration": calibration if estimated is None else f"estimated:{stereo_file}",
+        "n_requested": n,
+        "n_measured_sections": len(samples),
+        "n_skipped_no_complete_section": skipped,
+        "seed": seed,
+        "repeats": repeats,
+        "repeat_sections_per_glue": repeat_sections,
+        "paper": {k: list(v) for k, v in PAPER.items()},
+        "rows": rows,
+    }
+
+
+def _truth_value(truth: dict[str, Any], metric: str) -> float:
+    return float(truth[f"{metric}_mm"])
+
+
+def tabulate(
+    samples: Sequence[_Sample],
+    methods: Sequence[str],
+    glues: Sequence[str],
+    repeat: dict[tuple[str, str, str], list[float]],
+) -> list[dict[str, Any]]:
+    """One row per (glue, method, metric), plus the pooled 'all' glue."""
+    rows: list[dict[str, Any]] = []
+    for glue in [*glues, "all"]:
+        subset = [s for s in samples if glue in ("all", s.glue)]
+        for m in methods:
+            times = [s.times_ms[m] for s in subset if m in s.times_ms]
+            for metric in METRICS:
+                err, rel = [], []
+                missed = 0
+                for s in subset:
+                    res = s.results.get(m)
+                    value = None if res is None else (res.width_mm if metric == "width" else res.height_mm)
+                    if res is None or not res.detected or value is None:
+                        missed += 1
+                        continue
+                    truth = _truth_value(s.truth, metric)
+                    err.append(abs(value - truth))
+                    rel.append(abs(value - truth) / truth * 100.0 if truth > 0 else np.nan)
+                variances = [v for (g, mm, me), vs in repeat.items() if mm == m and me == metric
+                             and glue in ("all", g) for v in vs]
+                sigma = float(np.sqrt(np.mean(variances))) if variances else None
+                rows.append(
+                    {
+                        "glue": glue,
+                        "method": m,
+                        "metric": metric,
+                        "n": len(err),
+                        "missed": missed,
+                        "mae_mm": float(np.mean(err)) if err else None,
+                        "mre_pct": float(np.nanmean(rel)) if err else None,
+                        "p95_mm": float(np.percentile(err, 95)) if err else None,
+                        "mt_ms": float(np.median(times)) if times else None,
+                        "sigma_repeat_mm": sigma,
+                        "grr_pct": None if sigma is None else 6.0 * sigma / (2.0 * TOLERANCE_MM) * 100.0,
+                    }
+                )
+    return rows
+
+
+def format_table(doc: dict[str, Any]) -> str:
+    """The readable table (the README's), with the paper's figures beside ours."""
+
+    def f(v: Any, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    lines = [
+        f"machine: {doc['machine']['cpu']} ({doc['machine']['logical_cpus']} logical CPUs), one thread; "
+        f"detector: {doc['detector']}; calibration: {doc['calibration']}; "
+        f"{doc['n_measured_sections']} sections, seed {doc['seed']}",
+        "",
+        "| glue | method | metric | n | missed | MAE mm | MRE % | p95 mm | MT ms | sigma_rep mm | %GRR |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["rows"]:
+        lines.append(
+            f"| {r['glue']} | {r['method']} | {r['metric']} | {r['n']} | {r['missed']} | {f(r['mae_mm'], '.3f')} | "
+            f"{f(r['mre_pct'], '.2f')} | {f(r['p95_mm'], '.3f')} | {f(r['mt_ms'], '.1f')} | "
+            f"{f(r['sigma_repeat_mm'], '.4f')} | {f(r['grr_pct'], '.1f')} |"
+        )
+    p = doc["paper"]
+    lines.append(
+        f"| paper | MTCNN + refinement | width, height | - | - | {p['mae_mm'][0]}-{p['mae_mm'][1]} | "
+        f"{p['mre_pct'][0]}-{p['mre_pct'][1]} | - | {p['mt_ms'][0]:.0f}-{p['mt_ms'][1]:.0f} | - | - |"
+    )
+    return "\n".join(lines)

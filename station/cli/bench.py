@@ -1,0 +1,60 @@
+"""``station bench``: accuracy and speed of the measurement on freshly rendered sections (the paper's tables)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from station.cli._output import emit_json
+
+
+def _accuracy(args: argparse.Namespace) -> int:
+    from station.bench.accuracy import GLUES, METHODS, format_table, run_accuracy
+
+    glues = tuple(g for g in (args.glue or ",".join(GLUES)).split(",") if g)
+    methods = tuple(m for m in (args.methods or ",".join(METHODS)).split(",") if m)
+
+    def progress(msg: str) -> None:
+        if not args.quiet:
+            print(f"bench: {msg}", file=sys.stderr, flush=True)
+
+    doc = run_accuracy(
+        args.n,
+        args.seed,
+        glues=glues,
+        methods=methods,
+        calibration=args.calibration,
+        stereo_file=args.stereo,
+        model_dir=args.models,
+        repeats=args.repeats,
+        repeat_sections=args.repeat_sections,
+        progress=progress,
+    )
+    if args.json:
+        emit_json(doc)
+    else:
+        print(format_table(doc))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("bench", help="accuracy and speed benchmarks of the measurement (rendered data)")
+    verbs = p.add_subparsers(dest="bench_verb", metavar="BENCH", required=True)
+    acc = verbs.add_parser(
+        "accuracy",
+        help="render a fresh test set and print MAE, MRE, MT, repeatability and %%GRR per glue and method",
+    )
+    acc.add_argument("--n", type=int, default=300, help="sections to render (glues in turn; default 300)")
+    acc.add_argument("--seed", type=int, default=20261213, help="bench seed (sections derive from it)")
+    acc.add_argument("--glue", default=None, help="comma-separated glue kinds (default white,blue,black)")
+    acc.add_argument(
+        "--methods", default=None, help="comma-separated methods (default ours,refined,cascade,full-stripe)"
+    )
+    acc.add_argument("--calibration", choices=("true", "estimated"), default="true")
+    acc.add_argument("--stereo", default=None, help="estimated stereo.yaml (with --calibration estimated)")
+    acc.add_argument("--models", default=None, help="cascade model folder (default: the shipped models)")
+    acc.add_argument("--repeats", type=int, default=3, help="re-renders per bead for repeatability")
+    acc.add_argument("--repeat-sections", type=int, default=5, help="beads per glue for repeatability")
+    acc.add_argument("--json", action="store_true", help="print one JSON document")
+    acc.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    acc.set_defaults(handler=_accuracy)

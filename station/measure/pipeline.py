@@ -1,0 +1,398 @@
+"""Stereo pair + stereo calibration -> one bead cross-section, with confidence, flags and stage timings.
+
+Stages (each timed): the detector on the left and on the right image (the MTCNN cascade, or anything with
+its ``detect`` interface); the paper's refinement of the 5 key-point pairs (refine.py); sub-pixel stripe
+centres inside the detected regions (stripe.py); epipolar matching and triangulation of the stripe
+(stripe.py); the section geometry: laser plane, substrate, toes, apex (toes.py); the metrics (bead.py).
+
+``method`` picks how far the chain goes, so the bench can compare like with like:
+
+- ``cascade``: triangulate the cascade's key points as they come (the ablation);
+- ``refined``: the paper: cascade + section 3.3 refinement + triangulation;
+- ``ours``: the paper's chain, then key points, width, height and area from the stripe's own geometry
+  inside the detected region (falls back to ``refined`` where the stripe cannot carry it, with a flag).
+
+"No bead" is a result (``detected`` False with a reason in ``flags``). An image that is not 8-bit, is empty,
+or whose size differs from the calibration's is an ``InputError`` that says what was expected.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from station.calibration.files import StereoCalibration
+from station.errors import InputError
+from station.geometry import FloatArray, StereoRig
+from station.measure.bead import D, E, bead_centre_mm, bead_height_mm, bead_width_mm, cross_section_area_mm2
+from station.measure.refine import RefineResult, RefineSettings, refine_keypoints
+from station.measure.stripe import (
+    StripeCloud,
+    StripeCurve,
+    extract_centres,
+    stripe_axis,
+    triangulate_stripes,
+)
+from station.measure.toes import Section, ToeSettings, analyse_section
+
+METHODS = ("ours", "refined", "cascade")
+
+
+class DetectionLike(Protocol):
+    """What the pipeline reads from a detection (station.measure.mtcnn.Detection has exactly this)."""
+
+    @property
+    def box_px(self) -> tuple[float, float, float, float]: ...
+
+    @property
+    def score(self) -> float: ...
+
+    @property
+    def keypoints_px(self) -> NDArray[Any] | None: ...
+
+
+class Detector(Protocol):
+    """The coarse stage: ``Cascade.detect(image) -> list[Detection]``."""
+
+    def detect(self, image_u8: NDArray[np.uint8]) -> Sequence[DetectionLike]: ...
+
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    method: str = "ours"
+    refine: RefineSettings = field(default_factory=RefineSettings)
+    toes: ToeSettings = field(default_factory=ToeSettings)
+    roi_margin_along: float = 0.3  # the stripe ROI: the detected box widened along the stripe by this ...
+    roi_margin_across: float = 0.15  # ... and across it by this fraction of its size, each side
+    min_score: float = 0.5
+    low_contrast_grey: float = 30.0  # median stripe contrast below this: "low_contrast"
+    saturated_fraction: float = 0.25  # more stripe points than this saturated: "saturation"
+    disagreement_px: float = 4.0  # median epipolar distance of the raw cascade pairs above this
+    min_stripe_points: int = 15
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+
+
+@dataclass
+class SectionResult:
+    """One measured section. Key points A..E; pixels are distorted image pixels, mm the left camera frame."""
+
+    detected: bool
+    method: str
+    width_mm: float | None = None
+    height_mm: float | None = None
+    area_mm2: float | None = None
+    centre_mm: FloatArray | None = None
+    keypoints_left_px: FloatArray | None = None
+    keypoints_right_px: FloatArray | None = None
+    keypoints_cam_mm: FloatArray | None = None
+    confidence: float = 0.0
+    flags: list[str] = field(default_factory=list)
+    timing_ms: dict[str, float] = field(default_factory=dict)
+    refine_iterations: int = 0
+    refine_converged: bool = False
+    profile_mm: FloatArray | None = None
+    detections: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``station measure --json`` document."""
+
+        def lst(a: FloatArray | None) -> Any:
+            return None if a is None else np.asarray(a, dtype=float).tolist()
+
+        return {
+            "detected": self.detected,
+            "method": self.method,
+            "width_mm": self.width_mm,
+            "height_mm": self.height_mm,
+            "area_mm2": self.area_mm2,
+            "centre_mm": lst(self.centre_mm),
+            "keypoints_left_px": lst(self.keypoints_left_px),
+            "keypoints_right_px": lst(self.keypoints_right_px),
+            "keypoints_cam_mm": lst(self.keypoints_cam_mm),
+            "confidence": self.confidence,
+            "flags": list(self.flags),
+            "timing_ms": dict(self.timing_ms),
+            "refine": {"iterations": self.refine_iterations, "converged": self.refine_converged},
+        }
+
+
+# --------------------------------------------------------------------------------------------- inputs
+
+
+def as_mono_u8(image: Any, name: str) -> NDArray[np.uint8]:
+    """Validate one image: a non-empty 8-bit array, mono (H x W) or colour (H x W x 3, converted)."""
+    arr = np.asarray(image) if image is not None else None
+    if arr is None or arr.size == 0 or arr.ndim not in (2, 3):
+        shape = None if arr is None else list(arr.shape)
+        raise InputError(f"{name} image: expected a non-empty H x W 8-bit image, got shape {shape}",
+                         detail={"image": name, "shape": shape})
+    if arr.dtype != np.uint8:
+        raise InputError(f"{name} image: expected 8-bit pixels (uint8), got {arr.dtype}",
+                         detail={"image": name, "dtype": str(arr.dtype)})
+    if arr.ndim == 3:
+        if arr.shape[2] == 1:
+            arr = arr[:, :, 0]
+        elif arr.shape[2] in (3, 4):
+            import cv2
+
+            arr = cv2.cvtColor(arr, cv2.COLOR_BGR2GRAY if arr.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        else:
+            raise InputError(f"{name} image: expected 1 or 3 channels, got {arr.shape[2]}",
+                             detail={"image": name, "shape": list(arr.shape)})
+    return np.ascontiguousarray(arr)
+
+
+def check_size(image: NDArray[np.uint8], calibration: StereoCalibration, name: str) -> None:
+    w, h = calibration.image_size_px
+    if image.shape[:2] != (h, w):
+        raise InputError(
+            f"{name} image is {image.shape[1]} x {image.shape[0]} px but the stereo calibration is for "
+            f"{w} x {h} px (wrong camera, binning or a truncated frame?)",
+            detail={"image": name, "got_wh": [image.shape[1], image.shape[0]], "expected_wh": [w, h]},
+        )
+
+
+# ------------------------------------------------------------------------------------------- helpers
+
+
+def _best(dets: Sequence[DetectionLike], min_score: float) -> DetectionLike | None:
+    good = [d for d in dets if float(d.score) >= min_score]
+    return max(good, key=lambda d: float(d.score)) if good else None
+
+
+def _roi(
+    box: tuple[float, float, float, float], axis: str, along: float, across: float
+) -> tuple[float, float, float, float]:
+    x1, y1, x2, y2 = (float(v) for v in box)
+    w, h = x2 - x1, y2 - y1
+    mx, my = (along * w, across * h) if axis == "columns" else (across * w, along * h)
+    return x1 - mx, y1 - my, x2 + mx, y2 + my
+
+
+def _orientation(kp: FloatArray | None, box: tuple[float, float, float, float]) -> str:
+    if kp is not None and np.all(np.isfinite(kp)):
+        return stripe_axis(kp[E] - kp[D])
+    return "columns" if (box[2] - box[0]) >= (box[3] - box[1]) else "rows"
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.timing_ms: dict[str, float] = {}
+        self._t0 = time.perf_counter()
+        self._last = self._t0
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.timing_ms[name] = self.timing_ms.get(name, 0.0) + 1e3 * (now - self._last)
+        self._last = now
+
+    def total(self) -> None:
+        self.timing_ms["total"] = 1e3 * (time.perf_counter() - self._t0)
+
+
+def _metrics(kp_mm: FloatArray, profile_mm: FloatArray | None) -> tuple[float, float, float | None, FloatArray]:
+    width = bead_width_mm(kp_mm)
+    height = bead_height_mm(kp_mm)
+    area = None
+    if profile_mm is not None and len(profile_mm) >= 3:
+        try:
+            area = cross_section_area_mm2(kp_mm, profile_mm)
+        except ValueError:
+            area = None
+    return width, height, area, bead_centre_mm(kp_mm)
+
+
+# ------------------------------------------------------------------------------------------ the pipeline
+
+
+class BeadMeasurer:
+    """Measures stereo pairs against one calibration with one detector; build once, call per pair."""
+
+    def __init__(
+        self,
+        calibration: StereoCalibration,
+        detector: Detector,
+        settings: PipelineSettings | None = None,
+    ) -> None:
+        self.calibration = calibration
+        self.rig: StereoRig = calibration.rig
+        self.detector = detector
+        self.settings = settings or PipelineSettings()
+
+    def measure(self, left_image: Any, right_image: Any) -> SectionResult:
+        cfg = self.settings
+        left = as_mono_u8(left_image, "left")
+        right = as_mono_u8(right_image, "right")
+        check_size(left, self.calibration, "left")
+        check_size(right, self.calibration, "right")
+        clock = _Clock()
+        det_l = _best(self.detector.detect(left), cfg.min_score)
+        clock.lap("detect_left")
+        det_r = _best(self.detector.detect(right), cfg.min_score)
+        clock.lap("detect_right")
+        result = SectionResult(detected=False, method=cfg.method, timing_ms=clock.timing_ms)
+        if det_l is None or det_r is None:
+            result.flags += [f"no_detection_{side}" for side, d in (("left", det_l), ("right", det_r)) if d is None]
+            clock.total()
+            return result
+        result.detections = {
+            "left": {"box_px": list(det_l.box_px), "score": float(det_l.score)},
+            "right": {"box_px": list(det_r.box_px), "score": float(det_r.score)},
+        }
+        kp_l0 = None if det_l.keypoints_px is None else np.asarray(det_l.keypoints_px, float).reshape(5, 2)
+        kp_r0 = None if det_r.keypoints_px is None else np.asarray(det_r.keypoints_px, float).reshape(5, 2)
+        axis_l = _orientation(kp_l0, det_l.box_px)
+        axis_r = _orientation(kp_r0, det_r.box_px)
+        flags: list[str] = []
+        score = min(float(det_l.score), float(det_r.score))
+
+        # --- the paper: refine the key points, triangulate them
+        kp_paper_mm: FloatArray | None = None
+        ref: RefineResult | None = None
+        if kp_l0 is not None and kp_r0 is not None:
+            raw_disagreement = float(np.median(self.rig.epipolar_distance(kp_l0, kp_r0)))
+            if raw_disagreement > cfg.disagreement_px:
+                flags.append("lr_disagreement")
+            if cfg.method == "cascade":
+                kp_paper_mm = self.rig.triangulate(kp_l0, kp_r0)
+                pix_l, pix_r = kp_l0, kp_r0
+            else:
+                ref = refine_keypoints(left, right, self.rig, kp_l0, kp_r0, rms_px=self.calibration.rms_px,
+                                       settings=cfg.refine, axis_left=axis_l, axis_right=axis_r)
+                kp_paper_mm = self.rig.triangulate(ref.left_px, ref.right_px)
+                pix_l, pix_r = ref.left_px, ref.right_px
+                result.refine_iterations, result.refine_converged = ref.iterations, ref.converged
+                if not bool(np.all(ref.on_stripe)):
+                    flags.append("keypoint_off_stripe")
+        else:
+            flags.append("no_keypoints_from_detector")
+        clock.lap("refine")
+
+        if cfg.method in ("cascade", "refined"):
+            if kp_paper_mm is None:
+                result.flags = flags
+                clock.total()
+                return result
+            return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, score, clock, 1.0)
+
+        # --- ours: the stripe inside the detected regions
+        curve_l = extract_centres(left, _roi(det_l.box_px, axis_l, cfg.roi_margin_along, cfg.roi_margin_across),
+                                  axis=axis_l)
+        curve_r = extract_centres(right, _roi(det_r.box_px, axis_r, cfg.roi_margin_along, cfg.roi_margin_across),
+                                  axis=axis_r)
+        clock.lap("stripe")
+        flags += self._stripe_flags(curve_l, curve_r)
+        cloud = triangulate_stripes(self.rig, curve_l, curve_r, plane_tol_mm=cfg.toes.plane_tol_mm)
+        clock.lap("match")
+        section = None
+        if len(cloud.points_mm) >= cfg.min_stripe_points:
+            toe_cfg = replace(cfg.toes, blur_mm=self._blur_mm(cloud, curve_l, curve_r))
+            section = analyse_section(cloud.points_mm, initial_keypoints_mm=kp_paper_mm, settings=toe_cfg)
+        clock.lap("section")
+        if section is None or "no_bead_in_profile" in section.flags:
+            if section is not None:
+                flags += section.flags
+            if min(len(curve_l), len(curve_r)) < cfg.min_stripe_points:
+                flags.append("no_stripe")
+            if kp_paper_mm is None or "no_bead_in_profile" in flags or "no_stripe" in flags:
+                result.flags = flags
+                clock.total()
+                return result
+            flags.append("fallback_refined")
+            return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, 0.5 * score, clock, 1.0)
+        flags += section.flags
+        flags += self._coverage_flags(cloud)
+        kp_mm = section.keypoints_mm
+        pix_l, pix_r = self.rig.project(kp_mm)
+        quality = self._quality(section, cloud, curve_l, curve_r)
+        return self._finish(result, kp_mm, pix_l, pix_r, section, flags, score, clock, quality)
+
+    # ---------------------------------------------------------------------------------------- pieces
+
+    def _stripe_flags(self, curve_l: StripeCurve, curve_r: StripeCurve) -> list[str]:
+        cfg = self.settings
+        flags = []
+        contrast = min(curve_l.median_contrast, curve_r.median_contrast)
+        if 0 < contrast < cfg.low_contrast_grey:
+            flags.append("low_contrast")
+        if max(curve_l.saturated_fraction, curve_r.saturated_fraction) > cfg.saturated_fraction:
+            flags.append("saturation")
+        return flags
+
+    def _blur_mm(self, cloud: StripeCloud, curve_l: StripeCurve, curve_r: StripeCurve) -> float:
+        """The image blur (stripe sigma and the ridge detector's smoothing) as a length in the section."""
+        sigma_px = float(np.sqrt(2.0) * max(curve_l.sigma_px, curve_r.sigma_px))
+        depth_mm = float(np.median(cloud.points_mm[:, 2]))
+        focal_px = float(0.5 * (self.rig.left.K[0, 0] + self.rig.left.K[1, 1]))
+        return sigma_px * depth_mm / focal_px
+
+    @staticmethod
+    def _coverage_flags(cloud: StripeCloud) -> list[str]:
+        flags = []
+        if cloud.coverage_left < 0.6:
+            flags.append("left_stripe_unmatched")
+        if cloud.coverage_right < 0.6:
+            flags.append("right_stripe_unmatched")
+        return flags
+
+    @staticmethod
+    def _quality(section: Section, cloud: StripeCloud, curve_l: StripeCurve, curve_r: StripeCurve) -> float:
+        """In [0, 1]: how much of the stripe was matched and how well it fits one laser plane and substrate."""
+        coverage = min(1.0, 0.5 * (cloud.coverage_left + cloud.coverage_right) / 0.8)
+        plane = float(np.exp(-section.plane_rms_mm / 0.03))
+        noise = float(np.exp(-section.noise_mm / 0.03))
+        contrast = min(1.0, min(curve_l.median_contrast, curve_r.median_contrast) / 40.0)
+        return float(coverage * plane * noise * (0.5 + 0.5 * contrast) * section.inlier_fraction)
+
+    def _finish(
+        self,
+        result: SectionResult,
+        kp_mm: FloatArray,
+        pix_l: FloatArray,
+        pix_r: FloatArray,
+        section: Section | None,
+        flags: list[str],
+        score: float,
+        clock: _Clock,
+        quality: float,
+    ) -> SectionResult:
+        profile = None if section is None else section.profile_mm
+        try:
+            width, height, area, centre = _metrics(kp_mm, profile)
+        except ValueError:
+            result.flags = [*flags, "degenerate_keypoints"]
+            clock.total()
+            return result
+        clock.lap("metrics")
+        serious = {"lr_disagreement", "left_toe_not_found", "right_toe_not_found", "keypoint_off_stripe",
+                   "left_substrate_not_visible", "right_substrate_not_visible", "fallback_refined"}
+        penalty = 0.6 ** len(serious.intersection(flags)) * (0.8 if "low_contrast" in flags else 1.0)
+        result.detected = True
+        result.width_mm, result.height_mm, result.area_mm2 = width, height, area
+        result.centre_mm = centre
+        result.keypoints_cam_mm = kp_mm
+        result.keypoints_left_px, result.keypoints_right_px = pix_l, pix_r
+        result.profile_mm = profile
+        result.flags = sorted(set(flags))
+        result.confidence = float(np.clip(score * quality * penalty, 0.0, 1.0))
+        clock.total()
+        return result
+
+
+def measure_pair(
+    left_image: Any,
+    right_image: Any,
+    calibration: StereoCalibration,
+    detector: Detector,
+    settings: PipelineSettings | None = None,
+) -> SectionResult:
+    """One-shot form of :class:`BeadMeasurer`."""
+    return BeadMeasurer(calibration, detector, settings).measure(left_image, right_image)

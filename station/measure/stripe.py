@@ -1,0 +1,483 @@
+"""Sub-pixel laser-stripe centres inside a region of interest, and stereo matching of two stripe images.
+
+Centres: Steger's ridge detector (Steger 1998). The ROI is smoothed with a Gaussian matched to the stripe's
+own width; at every pixel the Hessian's most negative eigenvalue gives the direction across the stripe, and a
+second-order Taylor step along it gives the sub-pixel centre; a pixel contributes a centre when that step
+stays inside the pixel. Unlike a column-wise centroid this follows the stripe in any direction, which is what
+the bead's steep flanks (and the toes on them) need, and it stays unbiased on a saturated, flat-topped
+stripe because the smoothing scale follows the measured width.
+
+Matching uses the fact that both cameras see the same 3D laser curve: a stripe point of one image
+corresponds to where the epipolar line of that point crosses the stripe of the other image. The crossing is
+the intersection of the epipolar line with a line fitted to the other image's centres near it, so no ordering
+of the centres is needed. Everything is vectorised over the ROI: a few milliseconds for a bead-sized region.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from station.geometry import FloatArray, StereoRig
+
+SATURATION_LEVEL = 250
+# finite-difference stencils (first, second and mixed derivative; cv2.filter2D correlates, so d/dx is [-1, 0, 1])
+_D1 = np.array([[-0.5, 0.0, 0.5]], dtype=np.float32)
+_D2 = np.array([[1.0, -2.0, 1.0]], dtype=np.float32)
+_DXY = np.array([[0.25, 0.0, -0.25], [0.0, 0.0, 0.0], [-0.25, 0.0, 0.25]], dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class StripeCurve:
+    """Stripe centres found in one image (image pixels, distorted), sorted along the main scan axis.
+
+    ``contrast`` is the smoothed peak minus the ROI background (grey levels) per centre, ``saturated``
+    whether the raw pixel under it touched the top of the 8-bit range, ``normal_px`` the unit direction
+    across the stripe there.
+    """
+
+    points_px: FloatArray
+    contrast: FloatArray
+    saturated: NDArray[np.bool_]
+    normal_px: FloatArray
+    axis: str
+    noise_grey: float
+    sigma_px: float = 0.0
+
+    def __len__(self) -> int:
+        return len(self.points_px)
+
+    @property
+    def saturated_fraction(self) -> float:
+        return float(np.mean(self.saturated)) if len(self) else 0.0
+
+    @property
+    def median_contrast(self) -> float:
+        return float(np.median(self.contrast)) if len(self) else 0.0
+
+
+def empty_curve(axis: str = "columns") -> StripeCurve:
+    return StripeCurve(np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool), np.zeros((0, 2)), axis, 0.0)
+
+
+def clip_roi(roi_px: tuple[float, float, float, float], shape: tuple[int, ...]) -> tuple[int, int, int, int]:
+    """(x1, y1, x2, y2) float box -> integer inclusive box inside an image of ``shape`` (h, w)."""
+    h, w = int(shape[0]), int(shape[1])
+    x1 = max(0, int(np.floor(roi_px[0])))
+    y1 = max(0, int(np.floor(roi_px[1])))
+    x2 = min(w - 1, int(np.ceil(roi_px[2])))
+    y2 = min(h - 1, int(np.ceil(roi_px[3])))
+    return x1, y1, x2, y2
+
+
+def stripe_width_px(sub: FloatArray, axis: str) -> tuple[float, float, float]:
+    """(median FWHM across the stripe, background, noise) of an ROI, from its scan-line maxima."""
+    across = sub if axis == "columns" else sub.T
+    # The stripe can fill a good part of a tight ROI, so only the darker half estimates the noise.
+    low, background = np.percentile(across, [15.87, 50.0])
+    background = float(background)
+    noise = float(background - low) + 0.5
+    peak = across.max(axis=0)
+    strong = peak - background > max(10.0, 5.0 * noise)
+    if not np.any(strong):
+        return 0.0, background, noise
+    half = background + 0.5 * (peak[strong] - background)
+    fwhm = float(np.median(np.sum(across[:, strong] >= half[None, :], axis=0)))
+    return fwhm, background, noise
+
+
+def extract_centres(
+    image: NDArray[np.uint8],
+    roi_px: tuple[float, float, float, float] | None = None,
+    *,
+    axis: str = "columns",
+    min_contrast_grey: float = 3.0,
+    min_snr: float = 2.0,
+    sigma_px: float | None = None,
+) -> StripeCurve:
+    """Sub-pixel stripe centres (Steger) inside ``roi_px`` (x1, y1, x2, y2 inclusive; None = all).
+
+    A centre counts when the smoothed stripe stands ``min_contrast_grey`` above the ROI background and
+    ``min_snr`` times above its noise. ``sigma_px`` (the smoothing scale) defaults to the stripe's own
+    Gaussian sigma estimated from its full width at half maximum, clipped to 1..4 px.
+    """
+    if axis not in ("columns", "rows"):
+        raise ValueError(f"axis must be 'columns' or 'rows', got {axis!r}")
+    if image.ndim != 2 or image.size == 0:
+        return empty_curve(axis)
+    x1, y1, x2, y2 = clip_roi(roi_px or (0, 0, image.shape[1] - 1, image.shape[0] - 1), image.shape)
+    if x2 - x1 < 4 or y2 - y1 < 4:
+        return empty_curve(axis)
+    fwhm, background, noise = stripe_width_px(image[y1 : y2 + 1, x1 : x2 + 1].astype(np.float32), axis)
+    if fwhm <= 0.0:
+        return empty_curve(axis)
+    sigma = float(np.clip(fwhm / 2.355, 1.0, 4.0)) if sigma_px is None else float(sigma_px)
+    # Smooth a margin beyond the ROI so the centres near its edges see real pixels, not a replicated border.
+    pad = int(np.ceil(3.0 * sigma)) + 2
+    roi_x1, roi_y1, roi_x2, roi_y2 = x1, y1, x2, y2
+    x1, y1 = max(0, x1 - pad), max(0, y1 - pad)
+    x2, y2 = min(image.shape[1] - 1, x2 + pad), min(image.shape[0] - 1, y2 + pad)
+    raw = image[y1 : y2 + 1, x1 : x2 + 1]
+    sub = raw.astype(np.float32)
+    g = cv2.GaussianBlur(sub, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    gx = cv2.filter2D(g, -1, _D1, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.filter2D(g, -1, _D1.T, borderType=cv2.BORDER_REPLICATE)
+    gxx = cv2.filter2D(g, -1, _D2, borderType=cv2.BORDER_REPLICATE)
+    gyy = cv2.filter2D(g, -1, _D2.T, borderType=cv2.BORDER_REPLICATE)
+    gyx = cv2.filter2D(g, -1, _DXY, borderType=cv2.BORDER_REPLICATE)
+    # Hessian [[gxx, gxy], [gxy, gyy]]: its most negative eigenvalue and eigenvector (across the ridge)
+    half_tr = 0.5 * (gxx + gyy)
+    root = np.sqrt((0.5 * (gxx - gyy)) ** 2 + gyx**2)
+    lam = half_tr - root
+    nx = gyx
+    ny = lam - gxx
+    alt = np.abs(nx) + np.abs(ny) < 1e-9
+    nx = np.where(alt, lam - gyy, nx)
+    ny = np.where(alt, gyx, ny)
+    norm = np.hypot(nx, ny)
+    norm = np.where(norm > 0, norm, 1.0)
+    nx, ny = nx / norm, ny / norm
+    curv = gxx * nx * nx + 2.0 * gyx * nx * ny + gyy * ny * ny
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -(gx * nx + gy * ny) / curv
+    contrast = g - background
+    # a true centre is curved across like the stripe itself: -g'' >= a third of contrast / sigma_total^2
+    sigma_total2 = (fwhm / 2.355) ** 2 + sigma**2
+    ok = (
+        (lam < -np.maximum(contrast, 0.0) / (3.0 * sigma_total2))
+        & (curv < 0)
+        & (np.abs(t * nx) <= 0.5)
+        & (np.abs(t * ny) <= 0.5)
+        & (contrast >= min_contrast_grey)
+        & (contrast >= min_snr * noise)
+    )
+    # Junction artefacts (where the stripe bends sharply at a toe) sit on the flank of the real ridge: a
+    # centre must be at least 55 % as bright as the brightest smoothed pixel within 1.5 sigma_total of it.
+    reach = int(np.ceil(1.5 * np.sqrt(sigma_total2)))
+    local_max = cv2.dilate(contrast, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8))
+    ok &= contrast >= 0.55 * local_max
+    ok[:2, :] = ok[-2:, :] = False
+    ok[:, :2] = ok[:, -2:] = False
+    inside = np.zeros_like(ok)
+    inside[roi_y1 - y1 : roi_y2 - y1 + 1, roi_x1 - x1 : roi_x2 - x1 + 1] = True
+    ok &= inside
+    rows, cols = np.nonzero(ok)
+    if len(rows) == 0:
+        return empty_curve(axis)
+    tt = t[rows, cols]
+    px = cols + tt * nx[rows, cols] + x1
+    py = rows + tt * ny[rows, cols] + y1
+    pts = np.column_stack([px, py]).astype(np.float64)
+    order = np.argsort(pts[:, 0] if axis == "columns" else pts[:, 1], kind="stable")
+    normals = np.column_stack([nx[rows, cols], ny[rows, cols]]).astype(np.float64)
+    return StripeCurve(
+        pts[order],
+        contrast[rows, cols].astype(np.float64)[order],
+        (raw[rows, cols] >= SATURATION_LEVEL)[order],
+        normals[order],
+        axis,
+        noise,
+        sigma,
+    )
+
+
+def block_centroids_px(
+    image: NDArray[np.uint8], points_px: FloatArray, half_height_px: int, *, axis: str = "columns"
+) -> FloatArray:
+    """The paper's grey centroid of the stripe in a 3 x H_l block centred on each point (n x 2, NaN: none).
+
+    Each block is 3 scan lines along the stripe and ``2 * half_height_px + 1`` pixels across it, centred on
+    the point's row (for ``axis="columns"``; its column for ``"rows"``). The block's median is the
+    background; the profile is thresholded at 30 % of its peak over background before the centroid is
+    taken, which keeps it unbiased on a saturated stripe. The centroid is interpolated between the two
+    scan lines that bracket the point, so a sloping stripe gives no half-pixel rounding error. A block
+    without stripe (flat) or outside the image gives NaN.
+    """
+    img = image if axis == "columns" else image.T
+    pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+    along = pts[:, 0] if axis == "columns" else pts[:, 1]
+    across = pts[:, 1] if axis == "columns" else pts[:, 0]
+    n_across, n_along = img.shape[:2]
+    out = np.full((len(pts), 2), np.nan)
+    finite = np.isfinite(along) & np.isfinite(across)
+    s0 = np.floor(np.where(finite, along, 0.0)).astype(np.int64)
+    r0 = np.round(np.where(finite, across, 0.0)).astype(np.int64)
+    inside = finite & (s0 >= 1) & (s0 + 2 <= n_along - 1) & (r0 >= 0) & (r0 <= n_across - 1)
+    if not np.any(inside):
+        return out
+    idx = np.nonzero(inside)[0]
+    offs = np.arange(-half_height_px, half_height_px + 1)
+    rows = np.clip(r0[idx, None] + offs[None, :], 0, n_across - 1)  # k x L
+    cols = s0[idx, None] + np.arange(-1, 3)[None, :]  # k x 4
+    block = img[rows[:, :, None], cols[:, None, :]].astype(np.float64)  # k x L x 4
+    lines = np.stack([block[:, :, 0:3].mean(axis=2), block[:, :, 1:4].mean(axis=2)], axis=1)  # k x 2 x L
+    bg = np.median(lines, axis=2, keepdims=True)
+    peak = lines.max(axis=2, keepdims=True)
+    weights = np.clip(lines - (bg + 0.3 * (peak - bg)), 0.0, None)
+    total = weights.sum(axis=2)
+    ok = np.all((total > 0) & (peak[:, :, 0] - bg[:, :, 0] >= 1.0), axis=1)
+    centre_idx = (weights * offs[None, None, :]).sum(axis=2) / np.where(total > 0, total, 1.0)  # k x 2
+    frac = along[idx] - s0[idx]
+    centre = r0[idx] + (1.0 - frac) * centre_idx[:, 0] + frac * centre_idx[:, 1]
+    # rows clipped at the image edge make the offsets wrong: refuse those blocks
+    ok &= (r0[idx] - half_height_px >= 0) & (r0[idx] + half_height_px <= n_across - 1)
+    good = idx[ok]
+    if axis == "columns":
+        out[good] = np.column_stack([along[good], centre[ok]])
+    else:
+        out[good] = np.column_stack([centre[ok], along[good]])
+    return out
+
+
+def block_centroid_px(
+    image: NDArray[np.uint8], point_px: FloatArray, half_height_px: int, *, axis: str = "columns"
+) -> FloatArray | None:
+    """:func:`block_centroids_px` for one point; None where the block holds no stripe."""
+    c = block_centroids_px(image, np.asarray(point_px, dtype=np.float64).reshape(1, 2), half_height_px, axis=axis)
+    return None if not np.all(np.isfinite(c[0])) else c[0]
+
+
+def stripe_axis(direction_px: FloatArray) -> str:
+    """Scan by columns when the stripe runs closer to horizontal than vertical, else by rows."""
+    return "columns" if abs(float(direction_px[0])) >= abs(float(direction_px[1])) else "rows"
+
+
+# ------------------------------------------------------------------------------------------- stereo matching
+
+
+def _undistorted_to_pixels(rig: StereoRig, side: str, und_px: FloatArray) -> FloatArray:
+    cam = rig.camera(side)
+    k = cam.K
+    ny = (und_px[:, 1] - k[1, 2]) / k[1, 1]
+    nx = (und_px[:, 0] - k[0, 2] - k[0, 1] * ny) / k[0, 0]
+    return cam.normalized_to_pixels(np.column_stack([nx, ny]))
+
+
+def epipolar_crossings(
+    rig: StereoRig,
+    points_px: FloatArray,
+    from_side: str,
+    other: StripeCurve,
+    *,
+    prior_px: FloatArray | None = None,
+    radius_px: float = 1.5,
+    prior_radius_px: float = 4.0,
+    cluster_px: float = 5.0,
+) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Where each point's epipolar line crosses the other image's stripe (distorted pixels there).
+
+    The other image's centres within ``radius_px`` of the line are fitted by a line (weighted principal
+    axis) and intersected with the epipolar line, in undistorted pixels. Returns (crossings, counts):
+    ``counts`` 0 means no crossing (row NaN), 2 an ambiguous one (centres near the line spread over more
+    than ``cluster_px`` along it: the line meets the stripe twice; row NaN) unless ``prior_px`` (a predicted
+    position, e.g. from the laser plane) selects the centres within ``prior_radius_px`` of it.
+    """
+    n = len(points_px)
+    out = np.full((n, 2), np.nan)
+    counts = np.zeros(n, dtype=np.int64)
+    if n == 0 or len(other) < 2:
+        return out, counts
+    other_side = "right" if from_side == "left" else "left"
+    lines = rig.epipolar_lines(points_px, from_side)  # n x 3, unit normals, other's undistorted pixels
+    und = rig.camera(other_side).undistort_points(other.points_px)  # m x 2
+    # Signed distances of every centre to every line, kept sparse: only centres within radius_px count.
+    d = (lines[:, :2] @ und.T + lines[:, 2:3]).astype(np.float32)  # n x m (px)
+    rows, cols = np.nonzero(np.abs(d) < radius_px)
+    wv = 1.0 - np.abs(d[rows, cols]).astype(np.float64) / radius_px
+    if prior_px is not None:
+        prior_und = rig.camera(other_side).undistort_points(prior_px)
+        near = np.sum((und[cols] - prior_und[rows]) ** 2, axis=1) <= prior_radius_px**2
+        rows, cols, wv = rows[near], cols[near], wv[near]
+    ux, uy = und[cols, 0], und[cols, 1]
+
+    def acc(values: FloatArray) -> FloatArray:
+        out_: FloatArray = np.bincount(rows, weights=values, minlength=n)
+        return out_
+
+    total = acc(wv)
+    has = total > 0
+    safe = np.where(has, total, 1.0)
+    mx = acc(wv * ux) / safe
+    my = acc(wv * uy) / safe
+    sxx = acc(wv * ux * ux) / safe - mx * mx
+    syy = acc(wv * uy * uy) / safe - my * my
+    sxy = acc(wv * ux * uy) / safe - mx * my
+    support = np.bincount(rows, minlength=n)
+    # the spread of the centres along the epipolar line tells one crossing from two
+    along_x, along_y = -lines[:, 1], lines[:, 0]
+    var_along = sxx * along_x**2 + 2 * sxy * along_x * along_y + syy * along_y**2
+    single = var_along <= (cluster_px / 2.0) ** 2
+    # principal axis of the local centres = the stripe's tangent
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    tx, ty = np.cos(theta), np.sin(theta)
+    dot = lines[:, 0] * tx + lines[:, 1] * ty
+    well = np.abs(dot) > 0.2  # the epipolar line must cut the stripe at more than ~12 degrees
+    tau = -(lines[:, 0] * mx + lines[:, 1] * my + lines[:, 2]) / np.where(well, dot, 1.0)
+    hit = np.column_stack([mx + tau * tx, my + tau * ty])
+    enough = support >= 2
+    good = has & enough & single & well & (np.abs(tau) <= 2.0 * radius_px + 2.0)
+    counts = np.where(good, 1, np.where(has & enough & ~single, 2, 0)).astype(np.int64)
+    if np.any(good):
+        out[good] = _undistorted_to_pixels(rig, other_side, hit[good])
+    return out, counts
+
+
+@dataclass
+class StripeCloud:
+    """Triangulated stripe points (left camera frame, mm) with where they came from.
+
+    ``from_left`` marks points seeded by a left stripe centre, the others were seeded on the right;
+    ``monocular`` marks points placed by intersecting one camera's ray with the laser plane (where the stripe
+    runs along the epipolar lines and stereo is ill-conditioned), each verified by a stripe centre in the
+    other image at its projection. ``coverage_left`` / ``coverage_right``: the fraction of each image's
+    centres that ended up as a point.
+    """
+
+    points_mm: FloatArray
+    left_px: FloatArray
+    right_px: FloatArray
+    from_left: NDArray[np.bool_]
+    monocular: NDArray[np.bool_]
+    plane_origin_mm: FloatArray | None
+    plane_normal: FloatArray | None
+    plane_sigma_mm: float
+    coverage_left: float
+    coverage_right: float
+
+
+def empty_cloud() -> StripeCloud:
+    z2, zb = np.zeros((0, 2)), np.zeros(0, dtype=bool)
+    return StripeCloud(np.zeros((0, 3)), z2, z2, zb, zb, None, None, 0.0, 0.0, 0.0)
+
+
+def ray_plane_points(
+    rig: StereoRig, pts_px: FloatArray, side: str, origin: FloatArray, normal: FloatArray
+) -> FloatArray:
+    """Where the viewing rays of ``side``'s pixels meet the plane (left camera frame, mm)."""
+    rays = rig.camera(side).rays(pts_px)
+    if side == "left":
+        centre = np.zeros(3)
+        dirs = rays
+    else:
+        r_t = rig.R.T
+        centre = -r_t @ rig.T
+        dirs = rays @ r_t.T
+    denom = dirs @ normal
+    denom = np.where(np.abs(denom) < 1e-9, 1e-9, denom)
+    t = ((origin - centre) @ normal) / denom
+    out: FloatArray = centre[None, :] + t[:, None] * dirs
+    return out
+
+
+def _nearest_px(a: FloatArray, b: FloatArray) -> FloatArray:
+    """For each point of a, the distance to the nearest point of b (px)."""
+    if len(b) == 0 or len(a) == 0:
+        return np.full(len(a), np.inf)
+    d2 = (a[:, None, 0] - b[None, :, 0]) ** 2 + (a[:, None, 1] - b[None, :, 1]) ** 2
+    out: FloatArray = np.sqrt(d2.min(axis=1))
+    return out
+
+
+def triangulate_stripes(
+    rig: StereoRig,
+    left: StripeCurve,
+    right: StripeCurve,
+    *,
+    plane_tol_mm: float = 0.08,
+    agree_px: float = 1.5,
+    monocular: bool = True,
+) -> StripeCloud:
+    """Stereo-match two stripes through their epipolar crossings, triangulate, and complete by the laser plane.
+
+    1. Unambiguous crossings (both directions) are triangulated and fix the laser plane (trimmed fit).
+    2. Ambiguous crossings are re-matched with the crossing nearest to the plane's prediction.
+    3. A stereo point is kept when it lies within 4 sigma of the plane (at most ``plane_tol_mm``) and its
+       crossing agrees with the plane's prediction within ``agree_px`` (glints, secondary reflections and
+       crossings along a stripe that runs with the epipolar line fail one of the two).
+    4. With ``monocular``, every remaining centre is placed on the plane along its own ray, if the other
+       image has a stripe centre within ``agree_px`` of where that point projects.
+    """
+    from station.measure.toes import fit_plane  # toes -> bead only; imported here to keep layers flat
+
+    if len(left) < 2 or len(right) < 2:
+        return empty_cloud()
+    n_left = len(left)
+    hits_r, n_l = epipolar_crossings(rig, left.points_px, "left", right)
+    hits_l, n_r = epipolar_crossings(rig, right.points_px, "right", left)
+    pl = np.vstack([left.points_px, hits_l])
+    pr = np.vstack([hits_r, right.points_px])
+    counts = np.concatenate([n_l, n_r])
+    from_left = np.arange(len(pl)) < n_left
+    ok = counts == 1
+    if np.sum(ok) < 3:
+        return empty_cloud()
+    pts = np.full((len(pl), 3), np.nan)
+    pts[ok] = rig.triangulate(pl[ok], pr[ok])
+    origin, normal, inl = fit_plane(pts[ok], plane_tol_mm)
+    dist_inl = np.abs((pts[ok][inl] - origin) @ normal)
+    sigma = float(1.4826 * np.median(dist_inl)) if len(dist_inl) else plane_tol_mm
+    tol = float(np.clip(4.0 * sigma, 0.01, plane_tol_mm))
+    # 2. ambiguous crossings, with the plane's prediction as the prior
+    seeds = (
+        ("left", left, right, np.nonzero(n_l > 1)[0], 0),
+        ("right", right, left, np.nonzero(n_r > 1)[0], n_left),
+    )
+    for side, own, other, amb, base in seeds:
+        if len(amb) == 0:
+            continue
+        prior_3d = ray_plane_points(rig, own.points_px[amb], side, origin, normal)
+        prior = rig.project(prior_3d)[1 if side == "left" else 0]
+        hits, found = epipolar_crossings(rig, own.points_px[amb], side, other, prior_px=prior)
+        idx = base + amb
+        if side == "left":
+            pr[idx] = hits
+        else:
+            pl[idx] = hits
+        fix = idx[found == 1]
+        counts[fix] = 1
+        if len(fix):
+            pts[fix] = rig.triangulate(pl[fix], pr[fix])
+    # 3. keep the stereo points that agree with the plane
+    keep = counts == 1
+    with np.errstate(invalid="ignore"):
+        keep &= np.all(np.isfinite(pts), axis=1)
+        keep &= np.abs((pts - origin) @ normal) <= tol
+    seed_px = np.where(from_left[:, None], pl, pr)
+    plane_pts = np.vstack(
+        [
+            ray_plane_points(rig, seed_px[:n_left], "left", origin, normal),
+            ray_plane_points(rig, seed_px[n_left:], "right", origin, normal),
+        ]
+    )
+    pred_l, pred_r = rig.project(plane_pts)
+    partner = np.where(from_left[:, None], pr, pl)
+    predicted = np.where(from_left[:, None], pred_r, pred_l)
+    with np.errstate(invalid="ignore"):
+        keep &= np.linalg.norm(partner - predicted, axis=1) <= agree_px
+    mono = np.zeros(len(pl), dtype=bool)
+    if monocular:
+        # 4. the rest along their own rays, verified in the other image
+        rest_l = np.nonzero(~keep & from_left)[0]
+        rest_r = np.nonzero(~keep & ~from_left)[0]
+        if len(rest_l):
+            idx = rest_l[_nearest_px(pred_r[rest_l], right.points_px) <= agree_px]
+            pts[idx], pr[idx], mono[idx] = plane_pts[idx], pred_r[idx], True
+        if len(rest_r):
+            idx = rest_r[_nearest_px(pred_l[rest_r], left.points_px) <= agree_px]
+            pts[idx], pl[idx], mono[idx] = plane_pts[idx], pred_l[idx], True
+    final = keep | mono
+    return StripeCloud(
+        pts[final],
+        pl[final],
+        pr[final],
+        from_left[final],
+        mono[final],
+        origin,
+        normal,
+        sigma,
+        float(np.mean(final[:n_left])),
+        float(np.mean(final[n_left:])),
+    )

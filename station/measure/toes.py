@@ -1,0 +1,309 @@
+"""The bead cross-section from the triangulated stripe: laser plane, substrate line, sub-pixel toes, apex.
+
+Beyond the paper. The cascade and the refinement place B..E where a network learned to put them; here they
+follow from the stripe's own geometry. All triangulated stripe points lie in the laser plane, so the
+section is two-dimensional: a robust plane fit gives in-plane coordinates (s along the stripe from the left
+toe towards the right one, r perpendicular to it towards the cameras). The substrate on both sides of the
+bead is fitted by one line (the two sides are collinear on a flat part), the height above it is computed
+for every stripe point, and each toe is where the bead flank meets the substrate: the flank band between a
+noise-derived floor and 35 % of the height is fitted with s as a quadratic in height, evaluated at height 0
+(exact to second order for parabolic, elliptic and circular caps, whose toes have finite contact angles).
+The apex is the point farthest from the chord D-E, located to sub-sample with a local parabola.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from station.geometry import FloatArray
+from station.measure.bead import A, B, C, D, E
+
+
+@dataclass(frozen=True)
+class ToeSettings:
+    min_points: int = 12  # fewer stripe points than this: no section
+    plane_tol_mm: float = 0.08  # points farther from the laser plane are outliers (reflections, mismatches)
+    substrate_degree: int = 1
+    band_low_sigmas: float = 4.0  # the flank band starts this many noise sigmas above the substrate ...
+    band_low_fraction: float = 0.04  # ... or at this fraction of the bead height, whichever is higher
+    band_high_fraction: float = 0.5
+    blur_mm: float = 0.1  # image blur (stripe width + smoothing) in the section plane; the pipeline sets it
+    exclusion_blurs: float = 1.5  # flank points nearer the toe than this many blurs are rounded by the blur
+    min_side_mm: float = 0.4  # a substrate side shorter than this is "not visible"
+    noise_floor_mm: float = 0.004
+
+
+@dataclass
+class Section:
+    """The section found in the stripe points (left camera frame, mm)."""
+
+    keypoints_mm: FloatArray  # 5 x 3, A..E
+    plane_origin_mm: FloatArray
+    plane_normal: FloatArray
+    axis_s: FloatArray  # unit vector along the stripe, in the plane
+    axis_r: FloatArray  # unit vector in the plane, perpendicular to axis_s, towards the cameras
+    s_mm: FloatArray  # in-plane coordinates of the inlier stripe points, sorted by s
+    r_mm: FloatArray
+    height_above_substrate_mm: FloatArray
+    profile_mm: FloatArray  # inlier stripe points (3D), sorted by s
+    noise_mm: float
+    plane_rms_mm: float
+    inlier_fraction: float
+    flags: list[str] = field(default_factory=list)
+
+    def to_3d(self, s: FloatArray, r: FloatArray) -> FloatArray:
+        out: FloatArray = (
+            self.plane_origin_mm[None, :]
+            + np.asarray(s)[:, None] * self.axis_s[None, :]
+            + np.asarray(r)[:, None] * self.axis_r[None, :]
+        )
+        return out
+
+
+def fit_plane(
+    points_mm: FloatArray, tol_mm: float, iterations: int = 3
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """Least-squares plane through the points, refitted on the inliers (distance <= tol_mm) a few times."""
+    inl = np.ones(len(points_mm), dtype=bool)
+    origin = points_mm.mean(axis=0)
+    normal = np.array([0.0, 0.0, 1.0])
+    for _ in range(iterations):
+        pts = points_mm[inl]
+        if len(pts) < 3:
+            break
+        origin = pts.mean(axis=0)
+        _, _, vt = np.linalg.svd(pts - origin, full_matrices=False)
+        normal = vt[2]
+        new = np.abs((points_mm - origin) @ normal) <= tol_mm
+        if np.array_equal(new, inl) or np.sum(new) < 3:
+            break
+        inl = new
+    return origin, normal, inl
+
+
+def _polyfit(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
+    deg = min(degree, max(len(x) - 1, 0))
+    coef: FloatArray = np.polyfit(x, y, deg) if len(x) > deg else np.array([float(np.mean(y))])
+    return coef
+
+
+def _fit_toe(s_band: FloatArray, h_band: FloatArray, floor: float) -> float | None:
+    if len(s_band) >= 6 and float(np.ptp(h_band)) > 4.0 * floor:
+        return float(np.polyval(np.polyfit(h_band, s_band, 2), 0.0))
+    if len(s_band) >= 2 and float(np.ptp(h_band)) > 0.0:
+        return float(np.polyval(np.polyfit(h_band, s_band, 1), 0.0))
+    return None
+
+
+def _flank_toe(
+    s: FloatArray,
+    h: FloatArray,
+    *,
+    low: float,
+    high: float,
+    floor: float,
+    blur_mm: float,
+    exclusion_blurs: float = 3.0,
+) -> float | None:
+    """s where the flank reaches height 0, for one side of the apex.
+
+    ``s``/``h`` run from the apex outwards. The foot is the first point under ``floor`` (the substrate
+    noise). The image blur rounds the corner between flank and substrate within about 3 ``blur_mm`` of
+    it, so the flank is fitted (s as a quadratic in h, a line with few points) on the band between ``low``
+    and ``high`` that lies farther than that from the current toe estimate, and extrapolated to h = 0; the
+    estimate is iterated from the foot. The toe stays between the fitted band and the foot.
+    """
+    under = np.nonzero(h < floor)[0]
+    if len(under) == 0:
+        return None
+    foot = int(under[0])
+    s_foot = float(s[foot])
+    tops = np.nonzero(h[:foot] > high)[0]
+    start = int(tops[-1]) + 1 if len(tops) else 0
+    flank = np.arange(start, foot)
+    flank = flank[h[flank] >= low]
+    if len(flank) < 2:
+        i0 = max(foot - 1, 0)
+        h0, h1 = float(h[i0]), float(h[foot])
+        t = h0 / (h0 - h1) if h0 != h1 else 0.0
+        return float(s[i0] + t * (s[foot] - s[i0]))
+    toe = s_foot
+    for _ in range(4):
+        far = np.hypot(s[flank] - toe, h[flank]) >= exclusion_blurs * blur_mm
+        band = flank[far] if np.sum(far) >= 2 else flank[: max(2, len(flank) // 2)]
+        new = _fit_toe(s[band], h[band], floor)
+        if new is None:
+            break
+        inner = float(s[band[-1]])
+        new = float(np.clip(new, min(inner, s_foot), max(inner, s_foot)))
+        if abs(new - toe) < 1e-4:
+            toe = new
+            break
+        toe = new
+    return toe
+
+
+def analyse_section(
+    points_mm: FloatArray,
+    *,
+    initial_keypoints_mm: FloatArray | None = None,
+    settings: ToeSettings | None = None,
+) -> Section | None:
+    """The section from triangulated stripe points (N x 3, left camera frame). None when too few points.
+
+    ``initial_keypoints_mm`` (A..E, e.g. the refined cascade points) orient the stripe (D before E) and
+    seed the bead zone; without them the zone comes from the height profile alone.
+    """
+    cfg = settings or ToeSettings()
+    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < cfg.min_points:
+        return None
+    origin, normal, inl = fit_plane(pts, cfg.plane_tol_mm)
+    if np.sum(inl) < cfg.min_points:
+        return None
+    inlier_fraction = float(np.mean(inl))
+    plane_rms = float(np.sqrt(np.mean(((pts[inl] - origin) @ normal) ** 2)))
+    pts = pts[inl]
+    centred = pts - origin
+    centred -= np.outer(centred @ normal, normal)  # project into the plane
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    axis_s = vt[0] - (vt[0] @ normal) * normal
+    axis_s /= np.linalg.norm(axis_s)
+    if initial_keypoints_mm is not None:
+        if float((initial_keypoints_mm[E] - initial_keypoints_mm[D]) @ axis_s) < 0:
+            axis_s = -axis_s
+    elif axis_s[0] < 0:
+        axis_s = -axis_s
+    axis_r = np.cross(normal, axis_s)
+    if float(axis_r @ -origin) < 0:  # towards the cameras (the left camera sits at the origin)
+        axis_r = -axis_r
+    s = centred @ axis_s
+    r = centred @ axis_r
+    order = np.argsort(s)
+    s, r, pts = s[order], r[order], pts[order]
+    flags: list[str] = []
+
+    # --- substrate: points outside the bead zone, refitted on those near the line
+    if initial_keypoints_mm is not None:
+        k = (initial_keypoints_mm - origin) @ axis_s
+        s_left, s_right = float(min(k[D], k[B])), float(max(k[E], k[C]))
+        margin = 0.15 * max(s_right - s_left, 0.5) + 0.1
+        outside = (s < s_left - margin) | (s > s_right + margin)
+    else:
+        outside = np.ones(len(s), dtype=bool)
+    if np.sum(outside) < 4:
+        outside = np.ones(len(s), dtype=bool)
+    noise = cfg.noise_floor_mm
+    coef = _polyfit(s[outside], r[outside], cfg.substrate_degree)
+    for _ in range(4):
+        res = r - np.polyval(coef, s)
+        noise = max(1.4826 * float(np.median(np.abs(res[outside] - np.median(res[outside])))), cfg.noise_floor_mm)
+        near = outside & (np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm))
+        # without a seed zone, the bead is what stands up: trim asymmetrically
+        if initial_keypoints_mm is None:
+            near = np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm)
+            outside = near
+        if np.sum(near) < 4:
+            break
+        coef = _polyfit(s[near], r[near], cfg.substrate_degree)
+    height = r - np.polyval(coef, s)
+    # Nothing real lies under the substrate: points well below it are corner artefacts or mismatches.
+    above_floor = height >= -max(5.0 * noise, 0.03)
+    if np.sum(above_floor) >= cfg.min_points and not np.all(above_floor):
+        s, r, pts, height = s[above_floor], r[above_floor], pts[above_floor], height[above_floor]
+        flags.append("points_below_substrate_dropped")
+
+    # --- apex and the bead run around it
+    k_smooth = 5 if len(height) >= 15 else 1
+    smooth = np.convolve(height, np.ones(k_smooth) / k_smooth, mode="same")
+    i_apex = int(np.argmax(smooth))
+    h_max = float(smooth[i_apex])
+    if h_max < max(6.0 * noise, 0.03):
+        flags.append("no_bead_in_profile")
+        flat = _section(pts, s, r, height, origin, normal, axis_s, axis_r, None, noise, plane_rms, flags)
+        flat.inlier_fraction = inlier_fraction
+        return flat
+    lo = max(cfg.band_low_sigmas * noise, cfg.band_low_fraction * h_max)
+    hi = max(cfg.band_high_fraction * h_max, lo + 3.0 * noise)
+    toes: list[float] = []
+    for outward, side_name in ((-1, "left"), (1, "right")):
+        idx = np.arange(i_apex, -1, -1) if outward < 0 else np.arange(i_apex, len(s))
+        toe = _flank_toe(s[idx], height[idx], low=lo, high=hi, floor=2.0 * noise, blur_mm=cfg.blur_mm,
+                         exclusion_blurs=cfg.exclusion_blurs)
+        if toe is None:
+            flags.append(f"{side_name}_toe_not_found")
+            toe = float(s[idx[-1]])
+        side_len = (toe - float(s[0])) if outward < 0 else (float(s[-1]) - toe)
+        if side_len < cfg.min_side_mm:
+            flags.append(f"{side_name}_substrate_not_visible")
+        toes.append(toe)
+    s_toe = np.array(toes)
+    r_toe = np.polyval(coef, s_toe)
+    kp = np.zeros((5, 3))
+    toe_3d = _to3d(origin, axis_s, axis_r, s_toe, r_toe)
+    kp[D] = kp[B] = toe_3d[0]
+    kp[E] = kp[C] = toe_3d[1]
+    # --- apex: farthest from the chord D-E, to sub-sample with a local parabola in chord coordinates
+    chord = np.array([s_toe[1] - s_toe[0], r_toe[1] - r_toe[0]])
+    chord /= np.linalg.norm(chord)
+    perp = np.array([-chord[1], chord[0]])
+    t = (s - s_toe[0]) * chord[0] + (r - r_toe[0]) * chord[1]
+    dist = (s - s_toe[0]) * perp[0] + (r - r_toe[0]) * perp[1]
+    cand = np.nonzero((s > s_toe[0]) & (s < s_toe[1]))[0]
+    if len(cand) == 0:
+        cand = np.arange(len(s))
+    d_smooth = np.convolve(dist, np.ones(k_smooth) / k_smooth, mode="same")
+    i_top = int(cand[np.argmax(d_smooth[cand])])
+    half = max(3, int(0.08 * len(cand)))
+    win = np.arange(max(i_top - half, 0), min(i_top + half + 1, len(s)))
+    t_top, d_top = float(t[i_top]), float(dist[i_top])
+    if len(win) >= 5:
+        qd = np.polyfit(t[win], dist[win], 2)
+        if qd[0] < 0:
+            t_top = float(np.clip(-qd[1] / (2 * qd[0]), t[win].min(), t[win].max()))
+            d_top = float(np.polyval(qd, t_top))
+    top = np.array([s_toe[0], r_toe[0]]) + t_top * chord + d_top * perp
+    kp[A] = _to3d(origin, axis_s, axis_r, top[:1], top[1:])[0]
+    section = _section(pts, s, r, height, origin, normal, axis_s, axis_r, kp, noise, plane_rms, flags)
+    section.inlier_fraction = inlier_fraction
+    return section
+
+
+def _to3d(origin: FloatArray, axis_s: FloatArray, axis_r: FloatArray, s: FloatArray, r: FloatArray) -> FloatArray:
+    out: FloatArray = origin[None, :] + np.asarray(s)[:, None] * axis_s[None, :] + np.asarray(r)[:, None] * axis_r[None, :]
+    return out
+
+
+def _section(
+    pts: FloatArray,
+    s: FloatArray,
+    r: FloatArray,
+    height: FloatArray,
+    origin: FloatArray,
+    normal: FloatArray,
+    axis_s: FloatArray,
+    axis_r: FloatArray,
+    kp: FloatArray | None,
+    noise: float,
+    plane_rms: float,
+    flags: list[str],
+) -> Section:
+    return Section(
+        keypoints_mm=np.full((5, 3), np.nan) if kp is None else kp,
+        plane_origin_mm=origin,
+        plane_normal=normal,
+        axis_s=axis_s,
+        axis_r=axis_r,
+        s_mm=s,
+        r_mm=r,
+        height_above_substrate_mm=height,
+        profile_mm=pts,
+        noise_mm=noise,
+        plane_rms_mm=plane_rms,
+        inlier_fraction=1.0,
+        flags=flags,
+    )

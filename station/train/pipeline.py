@@ -1,0 +1,302 @@
+"""``station train mtcnn``: render, P-Net patches, train, mine R-Net data, train, mine O-Net data, train.
+
+Each stage's data follows the paper: P-Net from random squares of the rendered images, R-Net and O-Net
+mined from the detections of the stages before them (run through the exported ONNX models and the
+measurement cascade itself, so the next stage sees exactly the crops it will see at run time), topped
+up with jittered squares where mining gives too few of a kind. Rendered images and patches live in a
+work folder (never committed); the out folder receives the three ONNX models, ``cascade.json`` and
+``provenance.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from station.errors import InputError
+from station.measure.mtcnn import Cascade, fix_boxes
+from station.train.evaluate import evaluate_cascade
+from station.train.export import export_onnx
+from station.train.fit import FitConfig, fit, split
+from station.train.nets import build, parameter_count
+from station.train.samples import (
+    SampleSet,
+    Truth,
+    cut,
+    flip_horizontal,
+    quotas,
+    random_candidates,
+    select,
+    squared_truth_box,
+)
+
+STAGE_SIZE_PX = {"pnet": 12, "rnet": 24, "onet": 48}
+# Low thresholds when mining the next stage's data: recall matters more than precision there.
+MINING_THRESHOLDS = (0.3, 0.1, 0.7)
+
+
+class RenderedPairLike(Protocol):
+    @property
+    def left(self) -> np.ndarray: ...
+    @property
+    def right(self) -> np.ndarray: ...
+    @property
+    def truth(self) -> dict[str, Any]: ...
+
+
+Renderer = Callable[[int], RenderedPairLike]
+
+
+@dataclass
+class TrainConfig:
+    out_dir: Path
+    work_dir: Path
+    seed: int = 1
+    train_pairs: int = 400
+    eval_pairs: int = 100
+    eval_seed: int = 900_000
+    patches: dict[str, int] = field(
+        default_factory=lambda: {"pnet": 150_000, "rnet": 150_000, "onet": 150_000}
+    )
+    epochs: dict[str, int] = field(default_factory=lambda: {"pnet": 12, "rnet": 12, "onet": 12})
+    lr: float = 0.001
+    batch_size: int = 64
+    val_fraction: float = 0.1
+    min_size_px: float | None = None
+    thresholds: tuple[float, float, float] = (0.6, 0.7, 0.7)
+    threads: int = 2
+    command: str = ""
+
+
+def default_renderer() -> Renderer:
+    """The optical cell simulator (imported lazily: only offline tooling may use simulators)."""
+    from simulators.optics import render_random_section
+
+    def render(seed: int) -> RenderedPairLike:
+        pair: RenderedPairLike = render_random_section(seed)
+        return pair
+
+    return render
+
+
+class ImageStore:
+    """Rendered training pairs written once as PNG + JSON under the work folder, read back per stage."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def ensure(self, render: Renderer, seeds: list[int], tick: Callable[[], None]) -> None:
+        for seed in seeds:
+            doc_path = self.folder / f"{seed:09d}.json"
+            if not doc_path.is_file():
+                pair = render(seed)
+                cv2.imwrite(str(self.folder / f"{seed:09d}_left.png"), pair.left)
+                cv2.imwrite(str(self.folder / f"{seed:09d}_right.png"), pair.right)
+                doc_path.write_text(json.dumps(pair.truth))
+            tick()
+
+    def items(self, seeds: list[int], flip_seed: int) -> Iterator[tuple[np.ndarray, Truth]]:
+        """Both sides of every pair; each image flipped horizontally with probability 0.5."""
+        rng = np.random.default_rng(flip_seed)
+        for seed in seeds:
+            doc = json.loads((self.folder / f"{seed:09d}.json").read_text())
+            for side in ("left", "right"):
+                path = self.folder / f"{seed:09d}_{side}.png"
+                image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+                if image is None:
+                    raise InputError(f"cannot read rendered image {path}")
+                truth = Truth.from_json(doc, side)
+                if rng.random() < 0.5:
+                    image, truth = flip_horizontal(image, truth)
+                yield image, truth
+
+
+def derive_min_size_px(store: ImageStore, seeds: list[int]) -> float:
+    """Smallest squared bead side in the training images x 0.8 (bounded below by the 12-px cell)."""
+    sides = []
+    for _, truth in store.items(seeds, flip_seed=0):
+        if truth.box_px is not None:
+            sq = squared_truth_box(truth.box_px)
+            sides.append(float(sq[2] - sq[0] + 1))
+    return max(12.0, float(np.floor(0.8 * min(sides)))) if sides else 20.0
+
+
+def stage_samples(
+    stage: str,
+    items: list[tuple[np.ndarray, Truth]],
+    total: int,
+    seed: int,
+    min_side_px: float,
+    cascade: Cascade | None,
+    tick: Callable[[], None],
+) -> SampleSet:
+    """Patches for one stage: P-Net from random squares; R/O-Net mined from ``cascade`` then topped up."""
+    rng = np.random.default_rng(seed)
+    size = STAGE_SIZE_PX[stage]
+    quota = quotas(total, len(items))
+    parts: list[SampleSet] = []
+    for image, truth in items:
+        chosen: dict[str, np.ndarray] = {k: np.zeros((0, 4)) for k in quota}
+        if cascade is not None:
+            boxes = cascade.stage1(image)
+            if stage == "onet":
+                boxes = fix_boxes(cascade.stage2(image, boxes))
+            boxes = boxes[:, :4]
+            boxes = boxes[(boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])]
+            mined = select(boxes, truth, {k: v for k, v in quota.items() if k != "landmark"}, rng)
+            chosen.update(mined)
+        remaining = {k: quota[k] - chosen[k].shape[0] for k in quota}
+        if any(v > 0 for v in remaining.values()):
+            candidates = random_candidates(image, truth, rng, 200, min_side_px)
+            extra = select(candidates, truth, remaining, rng)
+            chosen = {k: np.concatenate([chosen[k], extra[k]]) for k in quota}
+        parts.append(cut(image, chosen, truth, size))
+        tick()
+    return SampleSet.concat(parts, size)
+
+
+def _console() -> Console:
+    return Console(stderr=True)
+
+
+def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[str, Any]:
+    """Train P-, R- and O-Net from scratch and write the model folder; returns the provenance document."""
+    torch.set_num_threads(config.threads)
+    cv2.setNumThreads(1)
+    started = datetime.now(UTC)
+    t_start = time.perf_counter()
+    render = render or default_renderer()
+    store = ImageStore(config.work_dir / "images")
+    seeds = [config.seed * 1_000_000 + i for i in range(config.train_pairs)]
+    timings: dict[str, float] = {}
+    stages: dict[str, Any] = {}
+    models_dir = config.work_dir / "models"
+    models_dir.mkdir(parents=True, exist_ok=True)
+    console = _console()
+    columns = (
+        TextColumn("{task.description:<26}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[info]}"),
+    )
+    with Progress(*columns, console=console, transient=False) as progress:
+        t0 = time.perf_counter()
+        task = progress.add_task("render training pairs", total=len(seeds), info="")
+        store.ensure(render, seeds, lambda: progress.advance(task))
+        timings["render_s"] = time.perf_counter() - t0
+        items = list(store.items(seeds, flip_seed=config.seed))
+        for stage in ("pnet", "rnet", "onet"):  # placeholders so mining can open the folder; overwritten
+            export_onnx(build(stage), stage, models_dir / f"{stage}.onnx")
+        min_size = config.min_size_px or derive_min_size_px(store, seeds)
+        for k, stage in enumerate(("pnet", "rnet", "onet")):
+            t0 = time.perf_counter()
+            cascade = None
+            if stage != "pnet":
+                cascade = Cascade(models_dir, min_size_px=min_size, thresholds=MINING_THRESHOLDS)
+            task = progress.add_task(f"{stage}: patches", total=len(items), info="")
+            data = stage_samples(
+                stage,
+                items,
+                config.patches[stage],
+                config.seed + 17 * k,
+                min_size,
+                cascade,
+                lambda task=task: progress.advance(task),  # type: ignore[misc]
+            )
+            timings[f"{stage}_samples_s"] = time.perf_counter() - t0
+            (config.work_dir / "patches").mkdir(exist_ok=True)
+            data.save(str(config.work_dir / "patches" / f"{stage}.npz"))
+            train, val = split(data, config.val_fraction, config.seed)
+            net = build(stage, in_channels=1, landmarks=True)
+            fc = FitConfig(
+                epochs=config.epochs[stage], batch_size=config.batch_size, lr=config.lr, seed=config.seed
+            )
+            t0 = time.perf_counter()
+            steps = max(1, -(-len(train) // fc.batch_size)) * fc.epochs
+            task = progress.add_task(f"{stage}: train", total=steps, info="")
+
+            def on_step(stage: str, step: int, total: int, info: dict[str, float], task: Any = task) -> None:
+                progress.update(
+                    task,
+                    completed=step,
+                    info=f"ep {int(info['epoch'])} loss {info['loss']:.3f} cls {info['cls']:.3f} "
+                    f"box {info['box']:.4f} lm {info['lm']:.4f}",
+                )
+
+            result = fit(net, stage, train, val, fc, on_step)
+            timings[f"{stage}_train_s"] = time.perf_counter() - t0
+            last = result.last()
+            progress.update(
+                task,
+                info=f"val acc {last['val_cls_acc']:.4f} recall {last['val_recall']:.4f} "
+                f"box {last['val_box_mse']:.4f} lm {last['val_lm_mse']:.5f}",
+            )
+            export_onnx(net, stage, models_dir / f"{stage}.onnx")
+            stages[stage] = {
+                "parameters": parameter_count(net),
+                "patches": data.counts,
+                "train": len(train),
+                "val": len(val),
+                "epochs": fc.epochs,
+                "history": [asdict(h) for h in result.history],
+            }
+        settings = {"min_size_px": min_size, "thresholds": list(config.thresholds), "factor": 0.709}
+        (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
+        metrics: dict[str, Any] = {}
+        if config.eval_pairs > 0:
+            t0 = time.perf_counter()
+            task = progress.add_task("evaluate held-out pairs", total=config.eval_pairs * 2, info="")
+            cascade = Cascade(models_dir)
+            metrics = evaluate_cascade(cascade, _held_out(render, config, lambda: progress.advance(task)))
+            timings["eval_s"] = time.perf_counter() - t0
+    config.out_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("pnet.onnx", "rnet.onnx", "onet.onnx", "cascade.json"):
+        (config.out_dir / name).write_bytes((models_dir / name).read_bytes())
+    timings["total_s"] = time.perf_counter() - t_start
+    provenance = {
+        "command": config.command,
+        "started_utc": started.isoformat(timespec="seconds"),
+        "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "seed": config.seed,
+        "train_pairs": config.train_pairs,
+        "train_seeds": [seeds[0], seeds[-1]] if seeds else [],
+        "eval_pairs": config.eval_pairs,
+        "eval_seed": config.eval_seed,
+        "lr": config.lr,
+        "batch_size": config.batch_size,
+        "threads": config.threads,
+        "cascade": settings,
+        "timings_s": {k: round(v, 1) for k, v in timings.items()},
+        "stages": stages,
+        "held_out": metrics,
+        "host": {"python": sys.version.split()[0], "torch": torch.__version__, "machine": platform.machine()},
+    }
+    (config.out_dir / "provenance.json").write_text(json.dumps(provenance, indent=2, default=float) + "\n")
+    return provenance
+
+
+def _held_out(
+    render: Renderer, config: TrainConfig, tick: Callable[[], None]
+) -> Iterator[tuple[str, np.ndarray, Truth]]:
+    """Fresh pairs from a seed range never used in training."""
+    for i in range(config.eval_pairs):
+        seed = config.eval_seed + i
+        pair = render(seed)
+        for side, image in (("left", pair.left), ("right", pair.right)):
+            yield f"{seed}_{side}", image, Truth.from_json(pair.truth, side)
+            tick()

@@ -1,0 +1,156 @@
+"""The section pipeline end to end: accuracy on known scenes, results for no bead, errors for bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from station.bench.synthetic import PerturbedTruthDetector, render_synthetic
+from station.errors import InputError
+from station.measure.pipeline import BeadMeasurer, PipelineSettings, measure_pair
+
+REQUIRED_KEYS = {
+    "detected", "width_mm", "height_mm", "area_mm2", "keypoints_left_px", "keypoints_right_px",
+    "keypoints_cam_mm", "confidence", "flags", "timing_ms",
+}
+
+
+def primed(pair, sigma_px: float = 1.5, seed: int = 0) -> PerturbedTruthDetector:  # type: ignore[no-untyped-def]
+    det = PerturbedTruthDetector(sigma_px=sigma_px, seed=seed)
+    det.prime(pair.left, pair.truth["keypoints_left_px"], pair.truth["bbox_left_px"])
+    det.prime(pair.right, pair.truth["keypoints_right_px"], pair.truth["bbox_right_px"])
+    return det
+
+
+@pytest.fixture(scope="module")
+def pairs():  # type: ignore[no-untyped-def]
+    return [
+        render_synthetic(31, width_mm=6.0, height_mm=1.5, shape="parabolic", centre_mm=-2.0),
+        render_synthetic(32, width_mm=10.0, height_mm=3.0, shape="parabolic", centre_mm=3.0),
+        render_synthetic(33, width_mm=4.0, height_mm=1.0, shape="elliptic"),
+    ]
+
+
+def test_ours_measures_the_known_bead(pairs) -> None:  # type: ignore[no-untyped-def]
+    for pair in pairs:
+        res = measure_pair(pair.left, pair.right, pair.stereo, primed(pair))
+        t = pair.truth
+        assert res.detected, res.flags
+        assert abs(res.width_mm - t["width_mm"]) < 0.25
+        assert abs(res.height_mm - t["height_mm"]) < 0.03
+        assert res.area_mm2 is not None and abs(res.area_mm2 - t["area_mm2"]) < 0.05 * t["area_mm2"]
+        assert 0.0 < res.confidence <= 1.0
+        # the reported key points are consistent: projecting the 3D points gives the 2D ones
+        pl, pr = pair.stereo.rig.project(res.keypoints_cam_mm)
+        np.testing.assert_allclose(pl, res.keypoints_left_px, atol=1e-6)
+        np.testing.assert_allclose(pr, res.keypoints_right_px, atol=1e-6)
+        # the apex lies within a pixel of the true apex in both images
+        assert np.linalg.norm(res.keypoints_left_px[0] - np.asarray(t["keypoints_left_px"])[0]) < 1.5
+
+
+def test_refinement_improves_on_the_raw_cascade(pairs) -> None:  # type: ignore[no-untyped-def]
+    errs = {"cascade": [], "refined": []}
+    for seed in range(3):
+        for pair in pairs:
+            truth_mm = np.asarray(pair.truth["keypoints_cam_mm"])
+            for method in errs:
+                res = measure_pair(pair.left, pair.right, pair.stereo, primed(pair, 2.0, seed),
+                                   PipelineSettings(method=method))
+                errs[method].append(float(np.mean(np.linalg.norm(res.keypoints_cam_mm - truth_mm, axis=1))))
+    assert np.mean(errs["refined"]) < 0.7 * np.mean(errs["cascade"])
+
+
+def test_result_document_is_json_with_the_cli_keys(pairs) -> None:  # type: ignore[no-untyped-def]
+    pair = pairs[0]
+    res = BeadMeasurer(pair.stereo, primed(pair)).measure(pair.left, pair.right)
+    doc = json.loads(json.dumps(res.to_dict()))
+    assert REQUIRED_KEYS <= set(doc)
+    assert len(doc["keypoints_cam_mm"]) == 5 and len(doc["keypoints_left_px"][0]) == 2
+    for stage in ("detect_left", "detect_right", "refine", "stripe", "match", "section", "total"):
+        assert doc["timing_ms"][stage] >= 0.0
+    assert doc["timing_ms"]["total"] >= doc["timing_ms"]["refine"]
+
+
+def test_no_detection_is_a_result_not_an_error(pairs) -> None:  # type: ignore[no-untyped-def]
+    pair = pairs[0]
+    res = measure_pair(pair.left, pair.right, pair.stereo, PerturbedTruthDetector())  # primes nothing
+    assert not res.detected
+    assert res.flags == ["no_detection_left", "no_detection_right"]
+    assert res.width_mm is None and res.confidence == 0.0
+
+
+def test_flat_substrate_with_a_hallucinated_detection_is_no_bead() -> None:
+    flat = render_synthetic(34, bead_present=False)
+    bead = render_synthetic(34)
+    det = PerturbedTruthDetector(sigma_px=1.0, seed=1)
+    det.prime(flat.left, bead.truth["keypoints_left_px"])
+    det.prime(flat.right, bead.truth["keypoints_right_px"])
+    res = measure_pair(flat.left, flat.right, flat.stereo, det)
+    assert not res.detected
+    assert "no_bead_in_profile" in res.flags
+
+
+def test_wrong_image_size_says_what_was_expected(pairs) -> None:  # type: ignore[no-untyped-def]
+    pair = pairs[0]
+    with pytest.raises(InputError, match=r"640 x 480 px but the stereo calibration is for 1280 x 1024"):
+        measure_pair(np.zeros((480, 640), np.uint8), pair.right, pair.stereo, primed(pair))
+    truncated = pair.right[: pair.right.shape[0] // 2]
+    with pytest.raises(InputError, match="right image"):
+        measure_pair(pair.left, truncated, pair.stereo, primed(pair))
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [np.zeros((0, 0), np.uint8), np.zeros((1024, 1280), np.float32), None, np.zeros((1024, 1280, 5), np.uint8)],
+    ids=["empty", "float", "none", "five-channels"],
+)
+def test_unusable_arrays_are_input_errors(pairs, bad) -> None:  # type: ignore[no-untyped-def]
+    pair = pairs[0]
+    with pytest.raises(InputError):
+        measure_pair(bad, pair.right, pair.stereo, primed(pair))
+
+
+@pytest.mark.parametrize("kind", ["black", "saturated", "noise"])
+def test_degenerate_images_with_a_detection_give_a_clear_result(pairs, kind) -> None:  # type: ignore[no-untyped-def]
+    pair = pairs[0]
+    shape = pair.left.shape
+    rng = np.random.default_rng(2)
+    img = {
+        "black": np.zeros(shape, np.uint8),
+        "saturated": np.full(shape, 255, np.uint8),
+        "noise": rng.integers(0, 256, shape, dtype=np.uint8),
+    }[kind]
+    img2 = img.copy()
+    det = PerturbedTruthDetector(sigma_px=1.0)
+    det.prime(img, pair.truth["keypoints_left_px"])
+    det.prime(img2, pair.truth["keypoints_right_px"])
+    res = measure_pair(img, img2, pair.stereo, det)
+    assert not res.detected
+    assert res.flags  # says why
+
+
+def test_colour_images_are_converted(pairs) -> None:  # type: ignore[no-untyped-def]
+    pair = pairs[0]
+    left3 = np.repeat(pair.left[:, :, None], 3, axis=2)
+    det = primed(pair)
+    det.prime(left3, pair.truth["keypoints_left_px"])
+    res = measure_pair(left3, pair.right, pair.stereo, det)
+    assert res.detected
+
+
+def test_unknown_method_is_refused() -> None:
+    with pytest.raises(ValueError, match="method"):
+        PipelineSettings(method="magic")
+
+
+def test_rendered_pair_from_the_optics_simulator() -> None:
+    optics = pytest.importorskip("simulators.optics")
+    pair = optics.render_random_section(5, glue="white", bead_present=True)
+    if pair.truth["width_mm"] is None:
+        pytest.fail("the renderer gave no complete section for this seed; pick another")
+    res = measure_pair(pair.left, pair.right, pair.stereo, primed(pair))
+    assert res.detected, res.flags
+    assert abs(res.width_mm - pair.truth["width_mm"]) < 0.4
+    assert abs(res.height_mm - pair.truth["height_mm"]) < 0.1

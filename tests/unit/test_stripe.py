@@ -1,0 +1,145 @@
+"""Sub-pixel stripe centres (Steger), the paper's block centroid, epipolar crossings and stripe triangulation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from station.bench.synthetic import render_synthetic, synthetic_rig
+from station.geometry import invert, transform_points
+from station.measure.stripe import (
+    block_centroid_px,
+    block_centroids_px,
+    epipolar_crossings,
+    extract_centres,
+    triangulate_stripes,
+)
+
+
+def line_image(
+    angle_deg: float,
+    offset_px: float,
+    *,
+    sigma_px: float = 1.5,
+    peak: float = 180.0,
+    size: tuple[int, int] = (120, 160),
+    noise: float = 0.0,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """A straight Gaussian stripe through (80, 60 + offset) at ``angle_deg`` from the x axis."""
+    h, w = size
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    c = np.array([80.0, 60.0 + offset_px])
+    t = np.radians(angle_deg)
+    n = np.array([-np.sin(t), np.cos(t)])
+    dist = (xx - c[0]) * n[0] + (yy - c[1]) * n[1]
+    img = 10.0 + peak * np.exp(-0.5 * dist**2 / sigma_px**2)
+    img += np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8), n, float(c @ n)
+
+
+def distances_to_line(pts: np.ndarray, n: np.ndarray, c: float) -> np.ndarray:
+    return np.abs(pts @ n - c)
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 25.0, 60.0, 85.0])
+@pytest.mark.parametrize("offset_px", [0.0, 0.3, 0.5])
+def test_centres_lie_on_the_line_at_any_angle(angle_deg: float, offset_px: float) -> None:
+    img, n, c = line_image(angle_deg, offset_px)
+    curve = extract_centres(img, (20, 20, 140, 100), axis="columns")
+    assert len(curve) > 40
+    d = distances_to_line(curve.points_px, n, c)
+    assert float(np.median(d)) < 0.03
+    assert float(np.max(d)) < 0.15
+
+
+def test_centres_with_noise_stay_sub_pixel() -> None:
+    img, n, c = line_image(10.0, 0.27, noise=3.0, seed=4)
+    curve = extract_centres(img, (10, 10, 150, 110))
+    d = distances_to_line(curve.points_px, n, c)
+    assert float(np.median(d)) < 0.1
+
+
+def test_saturated_flat_top_stripe_is_unbiased() -> None:
+    img, n, c = line_image(5.0, 0.4, sigma_px=2.0, peak=700.0)  # clipped at 255: a flat top
+    assert np.mean(img == 255) > 0.01
+    curve = extract_centres(img, (20, 20, 140, 100))
+    assert curve.saturated_fraction > 0.5
+    assert float(np.median(distances_to_line(curve.points_px, n, c))) < 0.05
+
+
+def test_black_or_empty_images_give_no_centres() -> None:
+    assert len(extract_centres(np.zeros((100, 100), np.uint8))) == 0
+    assert len(extract_centres(np.full((100, 100), 255, np.uint8))) == 0
+    assert len(extract_centres(np.zeros((0, 0), np.uint8))) == 0
+    assert len(extract_centres(np.zeros((100, 100), np.uint8), (50, 50, 51, 51))) == 0
+
+
+def test_block_centroid_interpolates_between_columns_on_a_sloping_stripe() -> None:
+    img, n, c = line_image(30.0, 0.0)
+    for x in (70.0, 70.25, 70.5, 70.8):
+        k = block_centroid_px(img, np.array([x, 60.0 + np.tan(np.radians(30.0)) * (x - 80.0) + 2.0]), 8)
+        assert k is not None
+        assert k[0] == pytest.approx(x)
+        expected_y = 60.0 + np.tan(np.radians(30.0)) * (x - 80.0)
+        # the 3-column average of a sloping line is centred on the middle column: exact to < 0.1 px
+        assert abs(k[1] - expected_y) < 0.1
+
+
+def test_block_centroid_is_none_without_stripe_and_vectorised_form_agrees() -> None:
+    img, _, _ = line_image(0.0, 0.0)
+    assert block_centroid_px(img, np.array([80.0, 20.0]), 5) is None  # block far from the stripe
+    assert block_centroid_px(img, np.array([0.2, 60.0]), 5) is None  # block leaves the image
+    pts = np.array([[50.0, 61.0], [90.5, 58.0], [80.0, 20.0]])
+    many = block_centroids_px(img, pts, 8)
+    assert np.all(np.isfinite(many[:2])) and np.all(np.isnan(many[2]))
+    for p, m in zip(pts[:2], many[:2], strict=True):
+        single = block_centroid_px(img, p, 8)
+        assert single is not None
+        np.testing.assert_allclose(single, m)
+
+
+def test_rows_axis_is_the_transpose_of_columns() -> None:
+    img, _, _ = line_image(80.0, 0.0)
+    k_rows = block_centroid_px(img, np.array([81.0, 60.0]), 8, axis="rows")
+    k_cols = block_centroid_px(img.T.copy(), np.array([60.0, 81.0]), 8, axis="columns")
+    assert k_rows is not None and k_cols is not None
+    np.testing.assert_allclose(k_rows, k_cols[::-1])
+
+
+@pytest.fixture(scope="module")
+def pair():  # type: ignore[no-untyped-def]
+    return render_synthetic(11, width_mm=5.0, height_mm=1.2, noise_grey=1.5)
+
+
+def test_epipolar_crossing_finds_the_partner_of_a_stripe_point(pair) -> None:  # type: ignore[no-untyped-def]
+    rig = pair.stereo.rig
+    kl = np.asarray(pair.truth["keypoints_left_px"])
+    kr = np.asarray(pair.truth["keypoints_right_px"])
+    box_r = (kr[:, 0].min() - 40, kr[:, 1].min() - 20, kr[:, 0].max() + 40, kr[:, 1].max() + 20)
+    right = extract_centres(pair.right, box_r)
+    hits, counts = epipolar_crossings(rig, kl[:1], "left", right)  # the apex
+    assert counts[0] == 1
+    assert float(np.linalg.norm(hits[0] - kr[0])) < 0.3
+
+
+def test_triangulated_stripe_lies_on_the_laser_plane(pair) -> None:  # type: ignore[no-untyped-def]
+    rig, w2l = synthetic_rig()
+    kl = np.asarray(pair.truth["keypoints_left_px"])
+    kr = np.asarray(pair.truth["keypoints_right_px"])
+
+    def box(k: np.ndarray) -> tuple[float, float, float, float]:
+        return (k[:, 0].min() - 60, k[:, 1].min() - 20, k[:, 0].max() + 60, k[:, 1].max() + 20)
+
+    cloud = triangulate_stripes(rig, extract_centres(pair.left, box(kl)), extract_centres(pair.right, box(kr)))
+    assert len(cloud.points_mm) > 200
+    assert cloud.coverage_left > 0.8 and cloud.coverage_right > 0.8
+    world = transform_points(invert(w2l), cloud.points_mm)
+    assert float(np.percentile(np.abs(world[:, 1]), 95)) < 0.02  # the laser plane is world y = 0
+    assert cloud.plane_normal is not None and abs(float(cloud.plane_normal @ w2l[:3, 1])) > 0.999
+
+
+def test_triangulation_needs_two_curves(pair) -> None:  # type: ignore[no-untyped-def]
+    rig = pair.stereo.rig
+    empty = extract_centres(np.zeros((10, 10), np.uint8))
+    assert len(triangulate_stripes(rig, empty, empty).points_mm) == 0

@@ -1,0 +1,102 @@
+"""Training smoke test: tiny rendered-like data, a few steps, export, and the cascade runs the result."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from station.measure.mtcnn import Cascade
+from station.train.pipeline import TrainConfig, train_cascade
+
+
+@dataclass
+class _Pair:
+    left: np.ndarray
+    right: np.ndarray
+    truth: dict[str, Any]
+
+
+def _stripe(rng: np.random.Generator, width: int, height: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """A bright line with a bump (the bead) on a dark background, and its exact key points."""
+    img = np.full((height, width), 10, np.float32)
+    y0 = rng.uniform(0.45, 0.6) * height
+    half = rng.uniform(0.12, 0.2) * width
+    bump = rng.uniform(0.08, 0.14) * height
+    cx = rng.uniform(half + 6, width - half - 6)
+    xs = np.arange(0.0, width, 0.5)
+    u = (xs - cx) / half
+    ys = y0 - np.where(np.abs(u) < 1, bump * (1 - u**2), 0.0)
+    pts = np.round(np.column_stack([xs, ys]) * 16).astype(np.int32)
+    cv2.polylines(img, [pts], False, 230, thickness=2, lineType=cv2.LINE_AA, shift=4)
+    kp = np.array([[cx, y0 - bump], [cx - half, y0], [cx + half, y0], [cx - half, y0], [cx + half, y0]])
+    return img.astype(np.uint8), kp, [cx - half, y0 - bump, cx + half, y0]
+
+
+def fake_render(seed: int) -> _Pair:
+    rng = np.random.default_rng(seed)
+    left, kl, bl = _stripe(rng, 160, 128)
+    right, kr, br = _stripe(rng, 160, 128)
+    truth = {
+        "glue": "test",
+        "image_size": [160, 128],
+        "bead_present": True,
+        "bbox_left_px": bl,
+        "bbox_right_px": br,
+        "keypoints_left_px": kl.tolist(),
+        "keypoints_right_px": kr.tolist(),
+    }
+    return _Pair(left, right, truth)
+
+
+def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Path) -> None:
+    config = TrainConfig(
+        out_dir=tmp_path / "models",
+        work_dir=tmp_path / "work",
+        seed=3,
+        train_pairs=4,
+        eval_pairs=1,
+        patches={"pnet": 280, "rnet": 140, "onet": 140},
+        epochs={"pnet": 1, "rnet": 1, "onet": 1},
+        lr=0.01,
+        threads=1,
+        command="test",
+    )
+    prov = train_cascade(config, fake_render)
+    for name in ("pnet.onnx", "rnet.onnx", "onet.onnx", "cascade.json", "provenance.json"):
+        assert (config.out_dir / name).is_file()
+    doc = json.loads((config.out_dir / "provenance.json").read_text())
+    assert doc["command"] == "test" and doc["seed"] == 3
+    for stage in ("pnet", "rnet", "onet"):
+        counts = doc["stages"][stage]["patches"]
+        assert counts["neg"] > 0 and counts["pos"] > 0 and counts["landmark"] > 0
+        assert doc["stages"][stage]["val"] > 0
+    assert doc["held_out"]["images"] == 2
+    cascade = Cascade(config.out_dir)
+    assert cascade.channels == 1
+    assert cascade.min_size_px == prov["cascade"]["min_size_px"] >= 12
+    assert isinstance(cascade.detect(fake_render(99).left), list)
+    # rendered images are cached in the work folder, never in the model folder
+    assert len(list((config.work_dir / "images").glob("*_left.png"))) == 4
+
+
+def test_train_verb_registers_without_importing_torch() -> None:
+    code = (
+        "import sys, argparse; import station.cli.train as t; p = argparse.ArgumentParser(); "
+        "t.register(p.add_subparsers()); assert 'torch' not in sys.modules, 'torch imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "station.cli", "train", "mtcnn", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
+    assert "--out" in out and "--patches" in out
