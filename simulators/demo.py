@@ -68,6 +68,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="demo-output", help="folder for the results and the report")
     parser.add_argument("--recipe", default=str(RECIPE))
     parser.add_argument("--config", default=str(CONFIG))
+    parser.add_argument(
+        "--bench",
+        action="store_true",
+        help="also drive the same recipe with --dry-run (motion and settle only) and print the ratio",
+    )
     args = parser.parse_args(argv)
     out = Path(args.out).resolve()
     data, report = out / "data", out / "report"
@@ -92,6 +97,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {r['planted']:7s} true {r['true_mm'][0]:6.1f}..{r['true_mm'][1]:6.1f} mm -> "
               f"{r['reported'] or '-':7s} at {where:24s} {status}")  # fmt: skip
     print(f"  other sections not OK: {unexplained}")
+    run = json.loads((report / "sections.json").read_text(encoding="utf-8"))["run"]
+    timing = run.get("timing") or {}
+    n = max(1, int(run["sections_planned"]))
+    total = float(timing.get("total_s") or 0.0)
+    if total > 0:
+        print(f"\ncycle: {total:.1f} s for {n} sections = {total / n:.2f} s per section, "
+              f"{60.0 * n / total:.1f} sections per minute")  # fmt: skip
+    if args.bench:
+        bench_cmd = [*cmd[:-4], "--dry-run", "--json", "--data", str(out / "data-dry-run")]
+        dry = subprocess.run(bench_cmd, cwd=REPO, capture_output=True, text=True, timeout=1800)
+        if dry.returncode == 0:
+            pure = float(json.loads(dry.stdout)["timing"]["total_s"])
+            print(f"bench: the same path with motion and settle only (dry run) takes {pure:.1f} s; "
+                  f"the inspection takes {total / pure:.2f} x that")  # fmt: skip
+        else:
+            print(f"bench: the dry run failed ({dry.stderr.strip()[-300:]})")
     verdict = "NOK" if code == 1 else "OK"
     print(f"\npart verdict: {verdict}   ({elapsed:.1f} s including the cell's start and stop)")
     print(f"report: {report / 'report.html'}")

@@ -179,7 +179,9 @@ class Seam:
             return s, d
         # Skip, per point, the segments that cannot be the closest (bounding circles of radius L/2).
         centre_dist = [np.hypot(x - cx, y - cy) for _, cx, cy, _ in self._bounds]
-        best_upper = np.min([cd + r for cd, (_, _, _, r) in zip(centre_dist, self._bounds, strict=True)], axis=0)
+        best_upper = np.min(
+            [cd + r for cd, (_, _, _, r) in zip(centre_dist, self._bounds, strict=True)], axis=0
+        )
         best_dist = np.full(x.shape, np.inf)
         best_s = np.zeros(x.shape)
         best_d = np.zeros(x.shape)
@@ -601,7 +603,10 @@ def board_texture(
 
 
 def board_facing(
-    cam2base: ArrayLike, board: CalibrationBoard, distance_mm: float = 200.0, tilt_rad: ArrayLike = (0.0, 0.0, 0.0)
+    cam2base: ArrayLike,
+    board: CalibrationBoard,
+    distance_mm: float = 200.0,
+    tilt_rad: ArrayLike = (0.0, 0.0, 0.0),
 ) -> CalibrationBoard:
     """A copy of ``board`` centred on the left camera's axis at ``distance_mm``, facing it, then tilted by the
     rotation vector ``tilt_rad`` (board frame) about its centre. Handy for calibration scenes."""
@@ -747,3 +752,47 @@ def random_part(
             defects.append(Defect("offset", s, float(rng.uniform(10.0, 40.0)), float(rng.normal(0.0, 2.0))))
     bead = Bead(**{**bead.__dict__, "defects": tuple(defects)})
     return Part(substrate, seam, bead, np.eye(4) if part2base is None else np.asarray(part2base))
+
+
+def demo_cell_world() -> World:
+    """The simulated cell's fixed scene: a flat panel with an L-shaped seam (line, arc, line) carrying a
+    white bead with one of each defect, and a ChArUco board beside it. Deterministic (no randomness).
+
+    Part frame: the seam starts at the part origin along +x; the panel lies 500 mm in front of the robot
+    base at z = 20 mm. Defects (arclength along the seam): neck at 60 mm, gap at 120 mm (10 mm long), blob at
+    180 mm, lateral offset of 2 mm around 240 mm.
+    """
+    from station.geometry import make_transform
+
+    seam = Seam(
+        (
+            LineSegment((0.0, 0.0), (150.0, 0.0)),
+            ArcSegment((150.0, 60.0), 60.0, -math.pi / 2, math.pi / 2),
+            LineSegment((210.0, 60.0), (210.0, 200.0)),
+        )
+    )
+    bead = Bead(
+        glue="white",
+        family="parabolic",
+        width_mm=6.0,
+        height_mm=2.0,
+        width_variation=((0.05, 90.0, 0.4),),
+        height_variation=((0.05, 70.0, 1.3),),
+        defects=(
+            Defect("neck", 60.0, 16.0, 0.5),
+            Defect("gap", 120.0, 10.0),
+            Defect("blob", 180.0, 10.0, 0.5),
+            Defect("offset", 240.0, 30.0, 2.0),
+        ),
+    )
+    part = Part(
+        Substrate(albedo=0.4, gloss=0.03, texture_contrast=0.1, texture_seed=7),
+        seam,
+        bead,
+        make_transform(np.zeros(3), [400.0, -150.0, 20.0]),
+        name="demo-panel",
+    )
+    board = CalibrationBoard(
+        kind="charuco", board2base=make_transform(np.array([math.pi, 0.0, 0.0]), [400.0, 150.0, 20.0])
+    )
+    return World(parts=(part,), boards=(board,))

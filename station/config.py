@@ -109,6 +109,7 @@ class Outputs(_Model):
 
     part_ok: str = "part_ok"
     part_nok: str = "part_nok"
+    busy: str | None = "busy"
 
 
 class Simulator(_Model):

@@ -30,6 +30,7 @@ from station.errors import RecipeError
 from station.geometry import FloatArray, pose_to_matrix
 
 SCHEMA_VERSION = 1
+MAX_SECTIONS_PER_SEAM = 10_000
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -352,6 +353,13 @@ def check_references(recipe: Recipe) -> list[tuple[tuple[Any, ...], str]]:
         if seam.path.start_offset_mm > length:
             problems.append(
                 (("seams", i, "path", "start_offset_mm"), f"beyond the seam end ({length:.1f} mm)")
+            )
+        elif (length - seam.path.start_offset_mm) / seam.path.pitch_mm >= MAX_SECTIONS_PER_SEAM:
+            problems.append(
+                (
+                    ("seams", i, "path", "pitch_mm"),
+                    f"{length:.1f} mm at this pitch is more than {MAX_SECTIONS_PER_SEAM} sections",
+                )
             )
         ordered = sorted(seam.segments, key=lambda s: s.from_mm)
         for j, seg in enumerate(seam.segments):

@@ -32,7 +32,7 @@ measure:
   model_dir: null                  # the shipped models (station/measure/models)
   params: {method: ours}
   capture_overhead_s: 0.03
-outputs: {part_ok: part_ok, part_nok: part_nok}
+outputs: {part_ok: part_ok, part_nok: part_nok, busy: busy}
 simulator:
   module: simulators.cell
   args: [--world, world.yaml]

@@ -142,6 +142,20 @@ class SerialIOBoard:
             log.warning("laser off at close failed (the board watchdog will switch it off): %s", exc)
         self._link.close()
 
+    def detach(self) -> None:
+        """Stop the heartbeat and release the port, leaving the laser as it is.
+
+        For commissioning (``station io ... laser on``): the board's watchdog then switches the laser off one
+        period later, which is the point of the check. The run engine uses ``close``.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._heartbeat is not None:
+            self._heartbeat.join(timeout=2.0)
+        self._link.close()
+
     # --- more of the board -------------------------------------------------------------------------
 
     def read_status(self) -> codec.Status:

@@ -297,7 +297,7 @@ class URRobot:
                 raise CommError(
                     f"robot {op} got no answer within {timeout_s:.1f} s",
                     device=DEVICE,
-                    detail={"op": op, "timeout_s": timeout_s},
+                    detail={"op": op, "timeout_s": timeout_s, "client_log": list(self._stderr_tail)[-8:]},
                 )
         finally:
             with self._pending_lock:

@@ -6,10 +6,13 @@ Public API (contract 2 of the team brief; keep these names working):
 - ``write_dataset(out_dir, count, seed, *, glue=None, config=None) -> Path``
 - ``render_pair_at(world, cam2base, rig=None, rng=None, *, effects=None, laser_on=True,
   ambient_fullwell=None) -> RenderedPair`` for the simulated cell (and calibration boards)
+- ``aim_cam2base(part, s_mm, rig)`` / ``aim_tcp2base(...)``: the pose that puts the laser across a seam
+  section (a recipe waypoint); ``simulators.world.demo_cell_world()`` is the simulated cell's scene.
 - ``RenderedPair`` (``.left``, ``.right`` uint8 mono, ``.truth`` DESIGN.md 6 dict, ``.stereo``), ``Rig``,
   ``RigSpec``, ``default_rig()``, ``build_rig()``, ``Effects``, ``SectionConfig``.
 """
 
+from simulators.optics.aim import aim_cam2base, aim_tcp2base
 from simulators.optics.dataset import (
     SectionConfig,
     head_pose_at,
@@ -32,6 +35,8 @@ __all__ = [
     "Rig",
     "RigSpec",
     "SectionConfig",
+    "aim_cam2base",
+    "aim_tcp2base",
     "build_rig",
     "default_rig",
     "head_pose_at",

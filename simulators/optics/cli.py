@@ -13,6 +13,9 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+from numpy.typing import NDArray
+
 from station.errors import StationError
 
 GLUE_CHOICES = ("white", "blue", "black", "mixed")
@@ -73,9 +76,7 @@ EXAMPLE_SEEDS = {"white": 12, "blue": 17, "black": 14}
 CROP_PX = (384, 192)
 
 
-def _crop(img: object, centre: tuple[float, float]) -> tuple[object, list[int]]:
-    import numpy as np
-
+def _crop(img: NDArray[np.uint8], centre: tuple[float, float]) -> tuple[NDArray[np.uint8], list[int]]:
     a = np.asarray(img)
     h, w = a.shape
     cw, ch = CROP_PX
@@ -93,7 +94,12 @@ def _examples(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     for glue, seed in EXAMPLE_SEEDS.items():
         pair = render_random_section(seed, glue=glue, bead_present=True)
-        doc: dict[str, object] = {"seed": seed, "glue": glue, "crop_size_px": list(CROP_PX), "truth": pair.truth}
+        doc: dict[str, object] = {
+            "seed": seed,
+            "glue": glue,
+            "crop_size_px": list(CROP_PX),
+            "truth": pair.truth,
+        }
         for side in ("left", "right"):
             x1, y1, x2, y2 = pair.truth[f"bbox_{side}_px"]
             crop, origin = _crop(getattr(pair, side), ((x1 + x2) / 2, (y1 + y2) / 2))

@@ -98,7 +98,9 @@ def fixed_pattern(spec: CameraSpec) -> tuple[F32, F32]:
     rng = np.random.default_rng(spec.noise_seed)
     gain = 1.0 + spec.prnu * rng.standard_normal((h, w), dtype=np.float32)
     col = spec.dsnu_dn * 0.5 * rng.standard_normal((1, w), dtype=np.float32)  # column FPN
-    offset = spec.dsnu_dn * rng.standard_normal((h, w), dtype=np.float32) + col + np.float32(spec.black_level_dn)
+    offset = (
+        spec.dsnu_dn * rng.standard_normal((h, w), dtype=np.float32) + col + np.float32(spec.black_level_dn)
+    )
     return gain.astype(np.float32), offset.astype(np.float32)
 
 

@@ -37,7 +37,7 @@ from simulators.optics.imaging import (
 from simulators.optics.rig import Rig, default_rig
 from simulators.optics.scene import cast, occluded
 from simulators.optics.stripe import SectionTruth, Stripe, sample_stripe, section_truth
-from simulators.world import CalibrationBoard, World, board_texture
+from simulators.world import CalibrationBoard, Part, World, board_texture
 from station.calibration.files import StereoCalibration
 from station.geometry import FloatArray, compose, invert, transform_points
 from station.measure.bead import bead_height_mm, bead_width_mm, cross_section_area_mm2
@@ -413,6 +413,63 @@ def _uneven(rng: np.random.Generator, shape: tuple[int, int], strength: float) -
     return out
 
 
+def _substrate_grid(
+    world: World, this2base: FloatArray, rays: FloatArray
+) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Ray parameter and part index of each grid ray's hit with the bare substrates (analytic, no glue)."""
+    best_t = np.full(len(rays), np.inf)
+    best_obj = np.full(len(rays), -1, dtype=np.int64)
+    for i, part in enumerate(world.parts):
+        this2part = compose(invert(part.part2base), this2base)
+        o = np.broadcast_to(this2part[:3, 3], rays.shape)
+        t = part.substrate.intersect(np.ascontiguousarray(o), rays @ this2part[:3, :3].T)
+        better = t < best_t
+        best_t = np.where(better, t, best_t)
+        best_obj = np.where(better, i, best_obj)
+    return best_t, best_obj
+
+
+def _glue_layer(
+    part: Part,
+    qx: F32,
+    qy: F32,
+    ray_part: tuple[F32, F32, F32],
+    light_dir_part: FloatArray,
+    glue_albedo: float,
+    candidates: NDArray[np.bool_],
+) -> tuple[NDArray[np.bool_], F32]:
+    """Where the image sees glue (half resolution) and its shaded albedo.
+
+    Per pixel: the bare-substrate hit (qx, qy) is moved back along the viewing ray to the glue's height
+    (two fixed-point steps: parallax of the bead), the glue thickness is evaluated exactly, and its normal by
+    central differences. Only pixels near the glue are evaluated.
+    """
+    shape = qx.shape
+    x = qx.ravel().astype(np.float64)
+    y = qy.ravel().astype(np.float64)
+    near = np.flatnonzero(candidates.ravel())
+    mask = np.zeros(x.size, dtype=bool)
+    value = np.zeros(x.size, np.float32)
+    if len(near) == 0:
+        return mask.reshape(shape), value.reshape(shape)
+    rx, ry, rz = (r.ravel()[near].astype(np.float64) for r in ray_part)
+    back = 1.0 / np.maximum(np.abs(rz), 0.05)
+    x0, y0 = x[near], y[near]
+    b = part.bead_thickness(x0, y0)
+    xs, ys = x0, y0
+    for _ in range(2):
+        xs, ys = x0 - b * back * rx, y0 - b * back * ry
+        b = part.bead_thickness(xs, ys)
+    on = b > 0.0
+    idx = near[on]
+    if len(idx):
+        n = part.normals(xs[on], ys[on])
+        shade = 0.45 + 0.55 * np.clip(n @ light_dir_part, 0.0, 1.0)
+        mask[idx] = True
+        value[idx] = glue_albedo * shade
+    return mask.reshape(shape), value.reshape(shape)
+
+
 def _ambient_electrons(
     world: World,
     cam2base: FloatArray,
@@ -422,6 +479,11 @@ def _ambient_electrons(
     level_e: float,
     rng: np.random.Generator,
 ) -> F32:
+    """The scene under ambient light (electrons): substrates with texture, glue, boards, uneven light.
+
+    Substrates are intersected analytically on a coarse pixel grid and interpolated to half resolution; the
+    glue is evaluated exactly per half-resolution pixel (so thin beads keep clean edges); boards per pixel.
+    """
     cam = rig.left if side == "left" else rig.right
     spec = rig.camera_spec(side)
     w, h = cam.image_size_px
@@ -431,46 +493,70 @@ def _ambient_electrons(
     _, rays = grid_rays(cam, step)
     gw = len(np.arange(0, w + step, step))
     gh = len(np.arange(0, h + step, step))
-    origins = np.zeros_like(rays)
-    hits = cast(world, this2base, origins, rays, precise=False)
-    t = np.where(np.isfinite(hits.t), hits.t, 5000.0)
+    t_hit, part_obj = _substrate_grid(world, this2base, rays)
+    t = np.where(np.isfinite(t_hit), t_hit, 5000.0)
     pts = rays * t[:, None]
-    obj = np.where(np.isfinite(hits.t), hits.obj, -1)
-    # shading of parts (boards are drawn per pixel below)
-    part_obj = np.where(obj < len(world.parts), obj, -1)
-    surf = _surface_info(world, this2base, pts, part_obj, effects.model_copy(update={"texture": False}))
-    light_dir = invert(this2base)[:3, :3] @ CEILING_LIGHT_BASE
-    shade = 0.45 + 0.55 * np.clip(surf.normals @ light_dir, 0.0, 1.0)
-    glossy = surf.ks * (np.clip(-(surf.normals * rays).sum(axis=1), 0, 1) ** 8)
-    value = (surf.albedo * shade + glossy) * (part_obj >= 0) + BACKGROUND_ALBEDO * (part_obj < 0)
-    field = _uneven(rng, (gh, gw), effects.ambient_unevenness).ravel()
-    grid_val = (value * field).reshape(gh, gw).astype(np.float32)
+    light_base = CEILING_LIGHT_BASE
+    value = np.full(len(rays), BACKGROUND_ALBEDO)
+    for i, part in enumerate(world.parts):
+        sel = np.flatnonzero(part_obj == i)
+        if len(sel) == 0:
+            continue
+        this2part = compose(invert(part.part2base), this2base)
+        q = transform_points(this2part, pts[sel])
+        sub = part.substrate
+        hgt = sub.height_mm
+        eps = 1e-3
+        gx = (hgt(q[:, 0] + eps, q[:, 1]) - hgt(q[:, 0] - eps, q[:, 1])) / (2 * eps)
+        gy = (hgt(q[:, 0], q[:, 1] + eps) - hgt(q[:, 0], q[:, 1] - eps)) / (2 * eps)
+        nn = np.column_stack([-gx, -gy, np.ones_like(gx)])
+        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+        light_part = part.part2base[:3, :3].T @ light_base
+        view_part = -(rays[sel] @ this2part[:3, :3].T)
+        shade = 0.45 + 0.55 * np.clip(nn @ light_part, 0.0, 1.0)
+        glossy = sub.gloss * np.clip(np.sum(nn * view_part, axis=1), 0.0, 1.0) ** 8
+        value[sel] = sub.albedo * shade + glossy
+    field = _uneven(rng, (gh, gw), effects.ambient_unevenness).astype(np.float32)
     # Ambient light is smooth and the substrate texture has 0.12 mm texels (about 2 px): build it at half
     # resolution and enlarge once at the end.
     hw, hh = (w + 1) // 2, (h + 1) // 2
     mx, my = _grid_maps(hw, hh, step / 2)
-    amb = as_f32(cv2.remap(grid_val, mx, my, cv2.INTER_LINEAR))
-    if effects.texture and world.parts and np.any(part_obj >= 0):
-        # Texture of the part most of the grid sees, looked up per pixel at interpolated part coordinates.
+
+    def up(grid: FloatArray) -> F32:
+        return as_f32(cv2.remap(grid.reshape(gh, gw).astype(np.float32), mx, my, cv2.INTER_LINEAR))
+
+    amb = up(value)
+    if world.parts and np.any(part_obj >= 0):
         counts = np.bincount(part_obj[part_obj >= 0], minlength=len(world.parts))
         pi = int(np.argmax(counts))
         part = world.parts[pi]
-        q = transform_points(compose(invert(part.part2base), this2base), pts)
-        sub_mask = ((part_obj == pi) & (surf.thickness_mm <= 0)).astype(np.float32)
-        tex = substrate_texture(
-            part.substrate.texture_seed, part.substrate.texture_contrast, part.substrate.brushed
-        )
-        n_tex = tex.shape[0]
-        tu = np.mod(q[:, 0] / TEXTURE_MM_PER_TEXEL, n_tex).reshape(gh, gw).astype(np.float32)
-        tv = np.mod(q[:, 1] / TEXTURE_MM_PER_TEXEL, n_tex).reshape(gh, gw).astype(np.float32)
-        # unwrap so that interpolation between grid nodes never jumps across the tile seam
-        tu = np.unwrap(np.unwrap(tu, period=n_tex, axis=1), period=n_tex, axis=0).astype(np.float32)
-        tv = np.unwrap(np.unwrap(tv, period=n_tex, axis=1), period=n_tex, axis=0).astype(np.float32)
-        fu = as_f32(np.mod(as_f32(cv2.remap(tu, mx, my, cv2.INTER_LINEAR)), n_tex))
-        fv = as_f32(np.mod(as_f32(cv2.remap(tv, mx, my, cv2.INTER_LINEAR)), n_tex))
-        tex_half = as_f32(cv2.remap(tex, fu, fv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
-        mask_half = as_f32(cv2.remap(sub_mask.reshape(gh, gw), mx, my, cv2.INTER_LINEAR))
-        amb = as_f32(amb * (1.0 + mask_half * (tex_half - 1.0)))
+        this2part = compose(invert(part.part2base), this2base)
+        q = transform_points(this2part, pts)
+        qx, qy = up(q[:, 0]), up(q[:, 1])
+        on_part = up((part_obj == pi).astype(np.float64))
+        if effects.texture:
+            tex = substrate_texture(
+                part.substrate.texture_seed, part.substrate.texture_contrast, part.substrate.brushed
+            )
+            n_tex = tex.shape[0]
+            fu = as_f32(np.mod(qx / np.float32(TEXTURE_MM_PER_TEXEL), n_tex))
+            fv = as_f32(np.mod(qy / np.float32(TEXTURE_MM_PER_TEXEL), n_tex))
+            tex_half = as_f32(cv2.remap(tex, fu, fv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
+            amb = as_f32(amb * (1.0 + on_part * (tex_half - 1.0)))
+        has_glue = part.bead is not None or part.blobs
+        if has_glue:
+            r_part = rays @ this2part[:3, :3].T
+            ray_half = (up(r_part[:, 0]), up(r_part[:, 1]), up(r_part[:, 2]))
+            glue = GLUE_OPTICS[part.bead.glue].albedo if part.bead is not None else 0.3
+            light_part = part.part2base[:3, :3].T @ light_base
+            # only pixels whose grid cell is within reach of glue (bead reach + parallax + a cell)
+            reach = 0.8 * part.max_bead_height_mm() + 2.0 * step * float(np.median(t)) / spec.focal_px
+            grid_near = (part.material_margin_mm(q[:, 0], q[:, 1]) < reach) & (part_obj == pi)
+            candidates = up(grid_near.astype(np.float64)) > 0.0
+            mask, glue_val = _glue_layer(part, qx, qy, ray_half, light_part, glue, candidates)
+            mask &= on_part > 0.5
+            amb = np.where(mask, glue_val, amb).astype(np.float32)
+    amb = as_f32(amb * up(field.astype(np.float64)))
     depth = float(np.median(pts[part_obj >= 0, 2])) if np.any(part_obj >= 0) else spec.focus_distance_mm
     sig2 = spec.psf_sigma_px**2
     if effects.defocus:
@@ -481,7 +567,7 @@ def _ambient_electrons(
     full = as_f32(cv2.resize(amb, (w, h), interpolation=cv2.INTER_LINEAR))
     if world.boards:
         full = _draw_boards(
-            world, cam2base, rig, side, full, t.reshape(gh, gw), light_dir, rng, effects, level_e
+            world, cam2base, rig, side, full, t.reshape(gh, gw), CEILING_LIGHT_BASE, rng, effects, level_e
         )
     out: F32 = full.astype(np.float32, copy=False)
     return out
@@ -494,7 +580,7 @@ def _draw_boards(
     side: str,
     amb: F32,
     grid_t: FloatArray,
-    light_dir: FloatArray,
+    light_dir: FloatArray,  # base frame
     rng: np.random.Generator,
     effects: Effects,
     level_e: float,
@@ -526,8 +612,8 @@ def _draw_boards(
         refl = cv2.remap(tex_f, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
         on = (t > 0) & (refl >= 0) & (t < t_parts)
         albedo = board.albedo_black + (board.albedo_white - board.albedo_black) * np.clip(refl, 0, 1)
-        normal = -invert(this2board)[:3, 2]
-        shade = 0.45 + 0.55 * max(float(normal @ light_dir), 0.0)
+        normal_base = -board.board2base[:3, 2]  # the printed face looks along -z of the board frame
+        shade = 0.45 + 0.55 * max(float(normal_base @ light_dir), 0.0)
         field = cv2.resize(
             _uneven(rng, (8, 10), 0.3 * effects.ambient_unevenness).astype(np.float32),
             (w, h),

@@ -24,7 +24,8 @@ MAX_GAP_PX = 0.35
 MAX_SUBDIVISION = 48
 REFINE_POINTS = 65
 REFINE_ITERS = 6
-APEX_ITERS = 3
+APEX_ITERS = 2
+APEX_POINTS = 129
 CONTINUITY_MM = 1e-5
 
 
@@ -174,30 +175,26 @@ def _refine_transitions(
     def on_first_hit(theta: FloatArray) -> NDArray[np.bool_]:
         return _on_bead(world, cam2base, rig, part_index, theta)[0]
 
-    out_lo, out_hi = lo.copy(), hi.copy()
+    n = len(lo)
     s_lo, s_hi = _k_section(on_substrate_curve, lo, hi)
     # check: the true first hits at the bracket ends must be the substrate curve's points
     both = np.concatenate([s_lo, s_hi])
     on_true, p_true = _on_bead(world, cam2base, rig, part_index, both)
     p_sub = _substrate_hits(world, cam2base, rig, part_index, both)
     on_sub = on_substrate_curve(both)
-    n = len(lo)
     near = np.linalg.norm(p_true - p_sub, axis=1) < CONTINUITY_MM
-    # the substrate side must be a true substrate hit; the bead side must be a bead hit at the same place
-    fast = (
-        near[:n] & near[n:] & (on_true == on_sub)[:n] & (on_true == on_sub)[n:] & (on_sub[:n] != on_sub[n:])
-    )
-    out_lo[fast], out_hi[fast] = s_lo[fast], s_hi[fast]
+    agree = on_true == on_sub
+    # the substrate side must be a true substrate hit; the bead side a bead hit at the same place
+    fast = near[:n] & near[n:] & agree[:n] & agree[n:] & (on_sub[:n] != on_sub[n:])
+    # on the fast path both ends sit on the substrate curve: use its exact points
+    out_lo, out_hi = s_lo.copy(), s_hi.copy()
+    p_lo, p_hi = p_sub[:n].copy(), p_sub[n:].copy()
     if np.any(~fast):
         slow_lo, slow_hi = _k_section(on_first_hit, lo[~fast], hi[~fast])
+        _, p_slow = _on_bead(world, cam2base, rig, part_index, np.concatenate([slow_lo, slow_hi]))
+        m = len(slow_lo)
         out_lo[~fast], out_hi[~fast] = slow_lo, slow_hi
-    _, p_lo = _on_bead(world, cam2base, rig, part_index, out_lo)
-    _, p_hi = _on_bead(world, cam2base, rig, part_index, out_hi)
-    # on the fast path both ends sit on the substrate curve: use its exact points
-    sub_lo = _substrate_hits(world, cam2base, rig, part_index, out_lo)
-    sub_hi = _substrate_hits(world, cam2base, rig, part_index, out_hi)
-    p_lo = np.where(fast[:, None], sub_lo, p_lo)
-    p_hi = np.where(fast[:, None], sub_hi, p_hi)
+        p_lo[~fast], p_hi[~fast] = p_slow[:m], p_slow[m:]
     return out_lo, out_hi, p_lo, p_hi
 
 
@@ -249,16 +246,18 @@ def section_truth(world: World, cam2base: FloatArray, rig: Rig, stripe: Stripe) 
     j = int(np.argmax(dist)) + i_in
     a_lo, a_hi = th[max(j - 1, i_in)], th[min(j + 1, i_out)]
     a_lo, a_hi = max(a_lo, th_bead_in), min(a_hi, th_bead_out)
+    apex = stripe.points_cam[j]
+    th_a = float(th[j])
+    best_dist = float(dist[j - i_in])
     for _ in range(APEX_ITERS):
-        grid = np.linspace(a_lo, a_hi, REFINE_POINTS)
-        _, pts = cast_fan(world, cam2base, rig, grid)[0:2]
+        grid = np.linspace(a_lo, a_hi, APEX_POINTS)
+        pts = cast_fan(world, cam2base, rig, grid)[1]
         dd = np.nan_to_num(_line_distance(pts, d_pt, e_pt), nan=-1.0)
         k = int(np.argmax(dd))
+        if dd[k] > best_dist:
+            best_dist, th_a, apex = float(dd[k]), float(grid[k]), pts[k]
         step = grid[1] - grid[0]
         a_lo, a_hi = max(grid[k] - step, th_bead_in), min(grid[k] + step, th_bead_out)
-    th_a = 0.5 * (a_lo + a_hi)
-    _, apex_pts = cast_fan(world, cam2base, rig, np.array([th_a]))[0:2]
-    apex = apex_pts[0]
     # Order left/right as seen in the left image.
     u_in = rig.left.project(sub_in[None])[0, 0]
     u_out = rig.left.project(sub_out[None])[0, 0]

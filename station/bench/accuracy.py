@@ -1,4 +1,4 @@
-"""The paper's Tables 1-3 on freshly rendered sections: MAE, MRE and time per measurement, per glue and method.
+"""The paper's Tables 1-3 on freshly rendered sections: MAE, MRE and time per measurement, per glue, method.
 
 Each section is rendered by the optics simulator (``simulators.optics``) with a seed derived from the
 bench seed, measured by every method, and compared with the renderer's exact ground truth. Methods:
@@ -9,8 +9,9 @@ bench seed, measured by every method, and compared with the renderer's exact gro
 - ``full-stripe``: the full-stripe reconstruction in the manner of Mao et al. (no detector).
 
 Repeatability re-renders the same bead (same world and pose) with fresh noise and reports the pooled
-standard deviation; %GRR = 6 sigma / (USL - LSL) for a +/- 1 mm tolerance. MT is the median wall time of
-one stereo pair through the method, on one thread (cv2 and onnxruntime pinned to one).
+standard deviation; %GRR = 6 sigma / (USL - LSL) for a +/- 1 mm tolerance. MT is the median CPU time of
+the measuring thread for one stereo pair through the method, everything pinned to one thread (cv2 and
+onnxruntime), so a busy shared machine does not inflate it; the median wall time is reported beside it.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 
 from station.calibration.files import StereoCalibration
 from station.errors import ConfigError
-from station.measure.pipeline import BeadMeasurer, Detector, PipelineSettings, SectionResult
+from station.measure.pipeline import BeadMeasurer, PipelineSettings, SectionResult
 
 METHODS = ("ours", "refined", "cascade", "full-stripe")
 GLUES = ("white", "blue", "black")
@@ -43,7 +44,8 @@ class _Sample:
     glue: str
     truth: dict[str, Any]
     results: dict[str, SectionResult] = field(default_factory=dict)
-    times_ms: dict[str, float] = field(default_factory=dict)
+    times_ms: dict[str, float] = field(default_factory=dict)  # CPU time of the measuring thread
+    wall_ms: dict[str, float] = field(default_factory=dict)
 
 
 def machine_info() -> dict[str, Any]:
@@ -88,7 +90,9 @@ def make_detector(model_dir: str | None, *, fallback_sigma_px: float, seed: int)
     )
 
 
-def _measure(method: str, measurer: dict[str, BeadMeasurer], calib: StereoCalibration, left: Any, right: Any) -> SectionResult:
+def _measure(
+    method: str, measurer: dict[str, BeadMeasurer], calib: StereoCalibration, left: Any, right: Any
+) -> SectionResult:
     if method == "full-stripe":
         from station.measure.baselines.full_stripe import measure_full_stripe
 
@@ -120,7 +124,13 @@ def run_accuracy(
     """Render ``n`` sections (glues in turn), measure them with every method, and tabulate."""
     import cv2
 
-    from simulators.optics import SectionConfig, pair_seed, random_section_scene, render_pair_at, render_random_section
+    from simulators.optics import (
+        SectionConfig,
+        pair_seed,
+        random_section_scene,
+        render_pair_at,
+        render_random_section,
+    )
 
     cv2.setNumThreads(1)
     for m in methods:
@@ -169,9 +179,10 @@ def run_accuracy(
         meas = measurers_for(calib)
         for m in methods:
             _prime(detector, pair)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             res = _measure(m, meas, calib, pair.left, pair.right)
-            sample.times_ms[m] = 1e3 * (time.perf_counter() - t0)
+            sample.times_ms[m] = 1e3 * (time.thread_time() - c0)
+            sample.wall_ms[m] = 1e3 * (time.perf_counter() - t0)
             sample.results[m] = res
         samples.append(sample)
         if progress is not None and (i + 1) % max(1, n // 20) == 0:
@@ -186,7 +197,9 @@ def run_accuracy(
         world, cam2base, rig, _, _ = random_section_scene(sec_seed, glue=glue, bead_present=True, config=cfg)
         values: dict[tuple[str, str], list[float]] = {}
         for k in range(repeats):
-            pair = render_pair_at(world, cam2base, rig, np.random.default_rng([sec_seed, k + 1]), effects=cfg.effects)
+            pair = render_pair_at(
+                world, cam2base, rig, np.random.default_rng([sec_seed, k + 1]), effects=cfg.effects
+            )
             if not pair.truth.get("bead_present") or pair.truth.get("width_mm") is None:
                 break
             calib = estimated if estimated is not None else pair.stereo
@@ -234,6 +247,7 @@ def tabulate(
         subset = [s for s in samples if glue in ("all", s.glue)]
         for m in methods:
             times = [s.times_ms[m] for s in subset if m in s.times_ms]
+            walls = [s.wall_ms[m] for s in subset if m in s.wall_ms]
             for metric in METRICS:
                 err, rel = [], []
                 missed = 0
@@ -246,8 +260,12 @@ def tabulate(
                     truth = _truth_value(s.truth, metric)
                     err.append(abs(value - truth))
                     rel.append(abs(value - truth) / truth * 100.0 if truth > 0 else np.nan)
-                variances = [v for (g, mm, me), vs in repeat.items() if mm == m and me == metric
-                             and glue in ("all", g) for v in vs]
+                variances = [
+                    v
+                    for (g, mm, me), vs in repeat.items()
+                    if mm == m and me == metric and glue in ("all", g)
+                    for v in vs
+                ]
                 sigma = float(np.sqrt(np.mean(variances))) if variances else None
                 rows.append(
                     {
@@ -260,6 +278,7 @@ def tabulate(
                         "mre_pct": float(np.nanmean(rel)) if err else None,
                         "p95_mm": float(np.percentile(err, 95)) if err else None,
                         "mt_ms": float(np.median(times)) if times else None,
+                        "wall_ms": float(np.median(walls)) if walls else None,
                         "sigma_repeat_mm": sigma,
                         "grr_pct": None if sigma is None else 6.0 * sigma / (2.0 * TOLERANCE_MM) * 100.0,
                     }
@@ -278,18 +297,21 @@ def format_table(doc: dict[str, Any]) -> str:
         f"detector: {doc['detector']}; calibration: {doc['calibration']}; "
         f"{doc['n_measured_sections']} sections, seed {doc['seed']}",
         "",
-        "| glue | method | metric | n | missed | MAE mm | MRE % | p95 mm | MT ms | sigma_rep mm | %GRR |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| glue | method | metric | n | missed | MAE mm | MRE % | p95 mm | MT ms (CPU) | wall ms "
+        "| sigma_rep mm | %GRR |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
         lines.append(
-            f"| {r['glue']} | {r['method']} | {r['metric']} | {r['n']} | {r['missed']} | {f(r['mae_mm'], '.3f')} | "
+            f"| {r['glue']} | {r['method']} | {r['metric']} | {r['n']} | {r['missed']} | "
+            f"{f(r['mae_mm'], '.3f')} | "
             f"{f(r['mre_pct'], '.2f')} | {f(r['p95_mm'], '.3f')} | {f(r['mt_ms'], '.1f')} | "
+            f"{f(r.get('wall_ms'), '.1f')} | "
             f"{f(r['sigma_repeat_mm'], '.4f')} | {f(r['grr_pct'], '.1f')} |"
         )
     p = doc["paper"]
     lines.append(
         f"| paper | MTCNN + refinement | width, height | - | - | {p['mae_mm'][0]}-{p['mae_mm'][1]} | "
-        f"{p['mre_pct'][0]}-{p['mre_pct'][1]} | - | {p['mt_ms'][0]:.0f}-{p['mt_ms'][1]:.0f} | - | - |"
+        f"{p['mre_pct'][0]}-{p['mre_pct'][1]} | - | {p['mt_ms'][0]:.0f}-{p['mt_ms'][1]:.0f} | - | - | - |"
     )
     return "\n".join(lines)

@@ -58,7 +58,9 @@ def synthetic_rig(spec: SyntheticRigSpec | None = None) -> tuple[StereoRig, Floa
     w2r = _look_at(np.array([0.0, half, sp.stand_off_mm]), np.zeros(3))
     l2r = w2r @ invert(w2l)
     left = PinholeCamera(k, np.array(sp.dist), sp.image_size_px)
-    right = PinholeCamera(k * [[1.002, 1, 1], [1, 0.999, 1], [1, 1, 1]], np.array(sp.dist) * 0.8, sp.image_size_px)
+    right = PinholeCamera(
+        k * [[1.002, 1, 1], [1, 0.999, 1], [1, 1, 1]], np.array(sp.dist) * 0.8, sp.image_size_px
+    )
     return StereoRig(left, right, l2r[:3, :3], l2r[:3, 3]), w2l
 
 
@@ -76,7 +78,9 @@ def bead_profile_mm(u_mm: FloatArray, width_mm: float, height_mm: float, shape: 
 
 
 def profile_area_mm2(width_mm: float, height_mm: float, shape: str) -> float:
-    return float(2.0 / 3.0 * width_mm * height_mm if shape == "parabolic" else np.pi / 4 * width_mm * height_mm)
+    return float(
+        2.0 / 3.0 * width_mm * height_mm if shape == "parabolic" else np.pi / 4 * width_mm * height_mm
+    )
 
 
 @dataclass
@@ -152,8 +156,12 @@ def render_synthetic(
 
     def bbox(k: FloatArray) -> list[float]:
         pad = 12.0
-        return [float(k[:, 0].min() - pad), float(k[:, 1].min() - pad), float(k[:, 0].max() + pad),
-                float(k[:, 1].max() + pad)]
+        return [
+            float(k[:, 0].min() - pad),
+            float(k[:, 1].min() - pad),
+            float(k[:, 0].max() + pad),
+            float(k[:, 1].max() + pad),
+        ]
 
     truth: dict[str, Any] = {
         "glue": "synthetic",
@@ -195,14 +203,19 @@ class PerturbedTruthDetector:
         self._rng = np.random.default_rng(seed)
         self._truth: dict[bytes, tuple[FloatArray, tuple[float, float, float, float]]] = {}
 
-    def prime(self, image: NDArray[np.uint8], keypoints_px: Any, box_px: Sequence[float] | None = None) -> None:
+    def prime(
+        self, image: NDArray[np.uint8], keypoints_px: Any, box_px: Sequence[float] | None = None
+    ) -> None:
         kp = np.asarray(keypoints_px, dtype=np.float64).reshape(5, 2)
         if box_px is None:
             pad = 12.0
             box = (kp[:, 0].min() - pad, kp[:, 1].min() - pad, kp[:, 0].max() + pad, kp[:, 1].max() + pad)
         else:
             box = (float(box_px[0]), float(box_px[1]), float(box_px[2]), float(box_px[3]))
-        self._truth[self.fingerprint(image)] = (kp, (float(box[0]), float(box[1]), float(box[2]), float(box[3])))
+        self._truth[self.fingerprint(image)] = (
+            kp,
+            (float(box[0]), float(box[1]), float(box[2]), float(box[3])),
+        )
 
     @staticmethod
     def fingerprint(image: NDArray[np.uint8]) -> bytes:

@@ -173,6 +173,13 @@ def check_motion(diversity: MotionDiversity, count: int) -> None:
             f"{diversity.max_relative_rotation_deg:.2f} deg); tilt the camera 10-35 deg around the board",
             detail=diversity.to_dict(),
         )
+    if diversity.max_relative_rotation_deg < MIN_RELATIVE_ROTATION_DEG:
+        raise CalibrationError(
+            "degenerate pose set: the rotations are too small (largest relative rotation "
+            f"{diversity.max_relative_rotation_deg:.1f} deg, need >= {MIN_RELATIVE_ROTATION_DEG:g}); "
+            "tilt the camera 10-35 deg around the board in several directions",
+            detail=diversity.to_dict(),
+        )
     if diversity.axis_scatter_eigenvalues[1] < 1e-3:
         raise CalibrationError(
             "degenerate pose set: every relative rotation is about one axis; rotate about at least two "

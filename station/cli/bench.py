@@ -1,4 +1,4 @@
-"""``station bench``: accuracy and speed of the measurement on freshly rendered sections (the paper's tables)."""
+"""``station bench``: accuracy and speed of the measurement on freshly rendered sections (paper tables)."""
 
 from __future__ import annotations
 

@@ -173,19 +173,25 @@ def _hand_eye_online(args: argparse.Namespace, board: Any, stereo: Any, truth: A
 
     if board is None:
         raise InputError("calibrate hand-eye --config: give the board with --board")
-    if args.sim:
-        raise ConfigError(
-            "calibrate hand-eye --sim: starting the simulated cell from here is not wired yet; start it "
-            "(simulators.cell) and point --config at a config whose devices reach it"
-        )
     loaded = load_config(args.config)
     cfg = loaded.config
     stereo_cal, he_cal = loaded.load_calibration()
     stereo = stereo or stereo_cal
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     samples = Path(args.samples) if args.samples else loaded.folder / "hand_eye_samples" / stamp
-    devices = []
+    devices: list[Any] = []
+    sim = None
     try:
+        if args.sim:
+            from station.run.simcell import SimCellProcess
+
+            if loaded.config.simulator is None:
+                raise ConfigError(f"{loaded.path}: field 'simulator': expected a section to use --sim")
+            sim = SimCellProcess(loaded, samples.parent / f"sim-cell-{stamp}.log")
+            loaded = loaded.with_device_params(sim.start())
+            cfg = loaded.config
+            if truth is None and he_cal.method == "truth":  # the simulated cell's file holds the truth
+                truth = he_cal.cam2tcp
         robot = build_device("robot", cfg.devices.robot)
         devices.append(robot)
         io = build_device("io_board", cfg.devices.io_board)
@@ -213,6 +219,8 @@ def _hand_eye_online(args: argparse.Namespace, board: Any, stereo: Any, truth: A
                 dev.close()
             except Exception as exc:  # each failure on the way out is reported on its own
                 print(f"station calibrate: closing {type(dev).__name__} failed: {exc}", file=sys.stderr)
+        if sim is not None:
+            sim.stop()
     doc = routine.result.to_dict()
     doc["samples_dir"] = str(routine.samples_dir)
     doc["rejected_samples"] = routine.rejected
@@ -273,7 +281,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     he.add_argument("--poses", type=int, default=15, help="number of poses to plan (15-20 recommended)")
     he.add_argument("--samples", help="where to save the raw samples (default: next to the config)")
     he.add_argument("--settle-s", type=float, default=1.0, help="wait after each move before capturing (s)")
-    he.add_argument("--sim", action="store_true", help="start the simulated cell first")
+    he.add_argument(
+        "--sim", action="store_true", help="start the config's simulated cell and calibrate against it"
+    )
     he.add_argument("--stereo", help="stereo calibration to use instead of the one named by config/samples")
     he.add_argument("--truth", help="hand-eye file with the true cam2tcp (simulation): report the error")
     he.add_argument("--refine", action="store_true", help="joint refinement on the reprojection error")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,9 @@ class Progress:
     def __init__(self, stream: Any, planned: int, estimate_s: float) -> None:
         from rich.console import Console
 
-        self.console = Console(file=stream, highlight=False, soft_wrap=True)
+        self.console = Console(
+            file=stream, highlight=False, soft_wrap=True, width=None if stream.isatty() else 140
+        )
         self.planned = planned
         self.estimate_s = estimate_s
         self.t0 = time.monotonic()
@@ -64,7 +67,7 @@ def print_table(summary: Any, stream: Any) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    console = Console(file=stream, highlight=False)
+    console = Console(file=stream, highlight=False, width=None if stream.isatty() else 120)
     table = Table(title=f"run {summary.run_id}: sections", show_lines=False)
     for col in ("section", "s (mm)", "verdict", "width", "height", "area", "offset", "failed checks"):
         table.add_column(
@@ -161,7 +164,11 @@ def _run(args: argparse.Namespace) -> int:
             sim = SimCellProcess(loaded, data / "sim-cell.log")
             overrides = sim.start()
             loaded = loaded.with_device_params(overrides)
-            print(f"simulated cell running (pid {sim.proc.pid if sim.proc else '?'})", file=out)
+            print(
+                f"simulated cell running (pid {sim.proc.pid if sim.proc else '?'}, "
+                f"fault injection {sim.ready.get('control')})",
+                file=out,
+            )
         measurer, model_dir = build_measurer(loaded, stereo)
         devices = open_devices(loaded.config)
         versions_doc = versions() | {"models": model_facts(model_dir)}
@@ -191,11 +198,26 @@ def _run(args: argparse.Namespace) -> int:
                 print("aborting", file=sys.stderr)
                 engine.request_abort()
 
+        # The engine runs in its own thread so that Ctrl-C (handled in the main thread) can overtake a move.
+        result: dict[str, Any] = {}
+
+        def target() -> None:
+            try:
+                result["summary"] = engine.run()
+            except BaseException as exc:
+                result["error"] = exc
+
         previous = signal.signal(signal.SIGINT, on_sigint)
         try:
-            summary = engine.run()
+            worker = threading.Thread(target=target, name="run-engine")
+            worker.start()
+            while worker.is_alive():
+                worker.join(0.2)
         finally:
             signal.signal(signal.SIGINT, previous)
+        if "error" in result:
+            raise result["error"]
+        summary = result["summary"]
     finally:
         if devices is not None:
             devices.close()

@@ -26,7 +26,6 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from station.calibration.files import StereoCalibration
 from station.errors import InputError
 from station.geometry import FloatArray, StereoRig
 from station.measure.bead import D, E, bead_centre_mm, bead_height_mm, bead_width_mm, cross_section_area_mm2
@@ -35,12 +34,29 @@ from station.measure.stripe import (
     StripeCloud,
     StripeCurve,
     extract_centres,
+    ideal_rig,
     stripe_axis,
     triangulate_stripes,
 )
 from station.measure.toes import Section, ToeSettings, analyse_section
 
 METHODS = ("ours", "refined", "cascade")
+
+
+class StereoCalibration(Protocol):
+    """What the pipeline reads of a stereo calibration (station.calibration.files.StereoCalibration).
+
+    A Protocol, because station.measure sits beside station.calibration in the layers and imports it not.
+    """
+
+    @property
+    def rig(self) -> StereoRig: ...
+
+    @property
+    def rms_px(self) -> float: ...
+
+    @property
+    def image_size_px(self) -> tuple[int, int]: ...
 
 
 class DetectionLike(Protocol):
@@ -132,11 +148,15 @@ def as_mono_u8(image: Any, name: str) -> NDArray[np.uint8]:
     arr = np.asarray(image) if image is not None else None
     if arr is None or arr.size == 0 or arr.ndim not in (2, 3):
         shape = None if arr is None else list(arr.shape)
-        raise InputError(f"{name} image: expected a non-empty H x W 8-bit image, got shape {shape}",
-                         detail={"image": name, "shape": shape})
+        raise InputError(
+            f"{name} image: expected a non-empty H x W 8-bit image, got shape {shape}",
+            detail={"image": name, "shape": shape},
+        )
     if arr.dtype != np.uint8:
-        raise InputError(f"{name} image: expected 8-bit pixels (uint8), got {arr.dtype}",
-                         detail={"image": name, "dtype": str(arr.dtype)})
+        raise InputError(
+            f"{name} image: expected 8-bit pixels (uint8), got {arr.dtype}",
+            detail={"image": name, "dtype": str(arr.dtype)},
+        )
     if arr.ndim == 3:
         if arr.shape[2] == 1:
             arr = arr[:, :, 0]
@@ -145,8 +165,10 @@ def as_mono_u8(image: Any, name: str) -> NDArray[np.uint8]:
 
             arr = cv2.cvtColor(arr, cv2.COLOR_BGR2GRAY if arr.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
         else:
-            raise InputError(f"{name} image: expected 1 or 3 channels, got {arr.shape[2]}",
-                             detail={"image": name, "shape": list(arr.shape)})
+            raise InputError(
+                f"{name} image: expected 1 or 3 channels, got {arr.shape[2]}",
+                detail={"image": name, "shape": list(arr.shape)},
+            )
     return np.ascontiguousarray(arr)
 
 
@@ -198,7 +220,9 @@ class _Clock:
         self.timing_ms["total"] = 1e3 * (time.perf_counter() - self._t0)
 
 
-def _metrics(kp_mm: FloatArray, profile_mm: FloatArray | None) -> tuple[float, float, float | None, FloatArray]:
+def _metrics(
+    kp_mm: FloatArray, profile_mm: FloatArray | None
+) -> tuple[float, float, float | None, FloatArray]:
     width = bead_width_mm(kp_mm)
     height = bead_height_mm(kp_mm)
     area = None
@@ -240,7 +264,9 @@ class BeadMeasurer:
         clock.lap("detect_right")
         result = SectionResult(detected=False, method=cfg.method, timing_ms=clock.timing_ms)
         if det_l is None or det_r is None:
-            result.flags += [f"no_detection_{side}" for side, d in (("left", det_l), ("right", det_r)) if d is None]
+            result.flags += [
+                f"no_detection_{side}" for side, d in (("left", det_l), ("right", det_r)) if d is None
+            ]
             clock.total()
             return result
         result.detections = {
@@ -258,20 +284,32 @@ class BeadMeasurer:
         kp_paper_mm: FloatArray | None = None
         ref: RefineResult | None = None
         if kp_l0 is not None and kp_r0 is not None:
-            raw_disagreement = float(np.median(self.rig.epipolar_distance(kp_l0, kp_r0)))
-            if raw_disagreement > cfg.disagreement_px:
-                flags.append("lr_disagreement")
             if cfg.method == "cascade":
+                raw_disagreement = float(np.median(self.rig.epipolar_distance(kp_l0, kp_r0)))
                 kp_paper_mm = self.rig.triangulate(kp_l0, kp_r0)
                 pix_l, pix_r = kp_l0, kp_r0
             else:
-                ref = refine_keypoints(left, right, self.rig, kp_l0, kp_r0, rms_px=self.calibration.rms_px,
-                                       settings=cfg.refine, axis_left=axis_l, axis_right=axis_r)
-                kp_paper_mm = self.rig.triangulate(ref.left_px, ref.right_px)
+                ref = refine_keypoints(
+                    left,
+                    right,
+                    self.rig,
+                    kp_l0,
+                    kp_r0,
+                    rms_px=self.calibration.rms_px,
+                    settings=cfg.refine,
+                    axis_left=axis_l,
+                    axis_right=axis_r,
+                )
+                assert ref.left_und_px is not None and ref.right_und_px is not None
+                assert ref.initial_epipolar_px is not None
+                raw_disagreement = float(np.median(ref.initial_epipolar_px[:, 1]))
+                kp_paper_mm = ideal_rig(self.rig).triangulate(ref.left_und_px, ref.right_und_px)
                 pix_l, pix_r = ref.left_px, ref.right_px
                 result.refine_iterations, result.refine_converged = ref.iterations, ref.converged
                 if not bool(np.all(ref.on_stripe)):
                     flags.append("keypoint_off_stripe")
+            if raw_disagreement > cfg.disagreement_px:
+                flags.append("lr_disagreement")
         else:
             flags.append("no_keypoints_from_detector")
         clock.lap("refine")
@@ -284,10 +322,12 @@ class BeadMeasurer:
             return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, score, clock, 1.0)
 
         # --- ours: the stripe inside the detected regions
-        curve_l = extract_centres(left, _roi(det_l.box_px, axis_l, cfg.roi_margin_along, cfg.roi_margin_across),
-                                  axis=axis_l)
-        curve_r = extract_centres(right, _roi(det_r.box_px, axis_r, cfg.roi_margin_along, cfg.roi_margin_across),
-                                  axis=axis_r)
+        curve_l = extract_centres(
+            left, _roi(det_l.box_px, axis_l, cfg.roi_margin_along, cfg.roi_margin_across), axis=axis_l
+        )
+        curve_r = extract_centres(
+            right, _roi(det_r.box_px, axis_r, cfg.roi_margin_along, cfg.roi_margin_across), axis=axis_r
+        )
         clock.lap("stripe")
         flags += self._stripe_flags(curve_l, curve_r)
         cloud = triangulate_stripes(self.rig, curve_l, curve_r, plane_tol_mm=cfg.toes.plane_tol_mm)
@@ -345,7 +385,7 @@ class BeadMeasurer:
 
     @staticmethod
     def _quality(section: Section, cloud: StripeCloud, curve_l: StripeCurve, curve_r: StripeCurve) -> float:
-        """In [0, 1]: how much of the stripe was matched and how well it fits one laser plane and substrate."""
+        """In [0, 1]: how much of the stripe was matched, how well it fits one laser plane and a substrate."""
         coverage = min(1.0, 0.5 * (cloud.coverage_left + cloud.coverage_right) / 0.8)
         plane = float(np.exp(-section.plane_rms_mm / 0.03))
         noise = float(np.exp(-section.noise_mm / 0.03))
@@ -372,8 +412,15 @@ class BeadMeasurer:
             clock.total()
             return result
         clock.lap("metrics")
-        serious = {"lr_disagreement", "left_toe_not_found", "right_toe_not_found", "keypoint_off_stripe",
-                   "left_substrate_not_visible", "right_substrate_not_visible", "fallback_refined"}
+        serious = {
+            "lr_disagreement",
+            "left_toe_not_found",
+            "right_toe_not_found",
+            "keypoint_off_stripe",
+            "left_substrate_not_visible",
+            "right_substrate_not_visible",
+            "fallback_refined",
+        }
         penalty = 0.6 ** len(serious.intersection(flags)) * (0.8 if "low_contrast" in flags else 1.0)
         result.detected = True
         result.width_mm, result.height_mm, result.area_mm2 = width, height, area

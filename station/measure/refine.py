@@ -88,6 +88,9 @@ class RefineResult:
     centroid_px: FloatArray  # 5 x 2: distance across the stripe to the block centroid (NaN: none), L and R
     stop_threshold_px: float
     on_stripe: NDArray[np.bool_] = field(default_factory=lambda: np.ones(5, dtype=bool))
+    left_und_px: FloatArray | None = None  # the refined points in undistorted pixels (for ideal_rig)
+    right_und_px: FloatArray | None = None
+    initial_epipolar_px: FloatArray | None = None  # the cascade pairs' distance to each other's lines
 
 
 # ----------------------------------------------------------------------------------------- one point
@@ -98,7 +101,7 @@ def _box_qp(q: FloatArray, b: FloatArray, lo: FloatArray, hi: FloatArray) -> Flo
 
     The optimum is either the unconstrained one or lies on an edge of the box, where the problem is 1-D.
     """
-    k = np.linalg.solve(q, b)
+    k: FloatArray = np.asarray(np.linalg.solve(q, b), dtype=np.float64)
     if np.all(k >= lo) and np.all(k <= hi):
         return k
 
@@ -166,6 +169,31 @@ def _minimax(problem: PointProblem, settings: RefineSettings, sigma_epipolar_px:
     return np.clip(k, problem.lo, problem.hi)
 
 
+def _weighted_batch(
+    k0: FloatArray,
+    lines: FloatArray,
+    cents: FloatArray,
+    has: NDArray[np.bool_],
+    across: FloatArray,
+    cfg: RefineSettings,
+    sigma_epipolar_px: float,
+) -> FloatArray:
+    """The ``weighted`` solution of every point at once, ignoring the box (checked by the caller)."""
+    w1 = 1.0 / cfg.sigma_cnn_px**2
+    w2 = 1.0 / sigma_epipolar_px**2
+    w3 = np.where(has, 1.0 / cfg.sigma_centroid_px**2, 0.0)
+    n, c = lines[:, :2], lines[:, 2]
+    q = (
+        w1 * np.eye(2)[None]
+        + w2 * n[:, :, None] * n[:, None, :]
+        + w3[:, None, None] * np.outer(across, across)
+    )
+    kc = np.where(has[:, None], cents, k0)
+    b = w1 * k0 - w2 * c[:, None] * n + (w3 * (kc @ across))[:, None] * across[None, :]
+    out: FloatArray = np.linalg.solve(q, b[:, :, None])[:, :, 0]
+    return out
+
+
 # ----------------------------------------------------------------------------------- pixel conversions
 
 
@@ -180,7 +208,7 @@ class LocalUndistortion:
     def __init__(self, cam: PinholeCamera, base_px: FloatArray, step_px: float = 1.0) -> None:
         base = np.asarray(base_px, dtype=np.float64).reshape(-1, 2)
         n = len(base)
-        probe = np.vstack([base, base + [step_px, 0.0], base + [0.0, step_px]])
+        probe = np.vstack([base, base + np.array([step_px, 0.0]), base + np.array([0.0, step_px])])
         und = cam.undistort_points(probe)
         self.base_px = base
         self.base_und = und[:n]
@@ -253,7 +281,9 @@ def refine_keypoints(
         hi = np.maximum(np.minimum(k0[side] + h_l, [w - 0.5, h - 0.5]), lo)
         bounds[side] = (lo, hi)
     centroid_cache: dict[str, FloatArray] = {}
-    across = {side: np.array([0.0, 1.0]) if axes[side] == "columns" else np.array([1.0, 0.0]) for side in sides}
+    across = {
+        side: np.array([0.0, 1.0]) if axes[side] == "columns" else np.array([1.0, 0.0]) for side in sides
+    }
 
     def centroids_und(side: str) -> FloatArray:
         if side not in centroid_cache:
@@ -271,13 +301,19 @@ def refine_keypoints(
         other = "right" if side == "left" else "left"
         lines = _lines(fund[side], und[other])
         cents = centroids_und(side)
+        has = np.all(np.isfinite(cents), axis=1)
+        on_stripe[~has] = False
         lo, hi = bounds[side]
-        new = np.empty((n_points, 2))
-        for i in range(n_points):
-            c = cents[i] if np.all(np.isfinite(cents[i])) else None
-            if c is None:
-                on_stripe[i] = False
-            problem = PointProblem(k0[side][i], lines[i], c, lo[i], hi[i], across[side])
+        if cfg.formulation == "weighted":
+            new = _weighted_batch(k0[side], lines, cents, has, across[side], cfg, sigma_epi)
+            todo = np.nonzero(np.any((new < lo) | (new > hi), axis=1))[0]  # the box binds: solve exactly
+        else:
+            new = np.empty((n_points, 2))
+            todo = np.arange(n_points)
+        for i in todo:
+            problem = PointProblem(
+                k0[side][i], lines[i], cents[i] if has[i] else None, lo[i], hi[i], across[side]
+            )
             new[i] = solve_point(problem, cfg, sigma_epi)
         moved = float(np.max(np.linalg.norm(new - und[side], axis=1), initial=0.0))
         und[side] = new
@@ -297,7 +333,16 @@ def refine_keypoints(
 
     iterations = 0
     converged = False
-    epi, cen = distances()
+    initial_epi = np.column_stack(
+        [
+            np.abs(
+                np.sum(_lines(fund[side], und[o])[:, :2] * und[side], axis=1)
+                + _lines(fund[side], und[o])[:, 2]
+            )
+            for side, o in (("left", "right"), ("right", "left"))
+        ]
+    )
+    epi, cen = initial_epi, np.full((n_points, 2), np.nan)
     for iterations in range(1, cfg.max_iterations + 1):  # noqa: B007 - the count is reported
         moved = max(refine_side("left"), refine_side("right"))
         epi, cen = distances()
@@ -307,4 +352,16 @@ def refine_keypoints(
             break
         if moved < cfg.move_tol_px:
             break
-    return RefineResult(px["left"], px["right"], iterations, converged, epi, cen, stop_px, on_stripe)
+    return RefineResult(
+        px["left"],
+        px["right"],
+        iterations,
+        converged,
+        epi,
+        cen,
+        stop_px,
+        on_stripe,
+        und["left"],
+        und["right"],
+        initial_epi,
+    )

@@ -21,10 +21,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from station.geometry import FloatArray, StereoRig
+from station.geometry import FloatArray, PinholeCamera, StereoRig
 
 SATURATION_LEVEL = 250
-# finite-difference stencils (first, second and mixed derivative; cv2.filter2D correlates, so d/dx is [-1, 0, 1])
+# finite-difference stencils: first, second and mixed derivative (cv2.filter2D correlates: d/dx is [-1, 0, 1])
 _D1 = np.array([[-0.5, 0.0, 0.5]], dtype=np.float32)
 _D2 = np.array([[1.0, -2.0, 1.0]], dtype=np.float32)
 _DXY = np.array([[0.25, 0.0, -0.25], [0.0, 0.0, 0.0], [-0.25, 0.0, 0.25]], dtype=np.float32)
@@ -214,7 +214,8 @@ def block_centroids_px(
     cols = s0[idx, None] + np.arange(-1, 3)[None, :]  # k x 4
     block = img[rows[:, :, None], cols[:, None, :]].astype(np.float64)  # k x L x 4
     lines = np.stack([block[:, :, 0:3].mean(axis=2), block[:, :, 1:4].mean(axis=2)], axis=1)  # k x 2 x L
-    bg = np.median(lines, axis=2, keepdims=True)
+    mid = lines.shape[2] // 2
+    bg = np.partition(lines, mid, axis=2)[:, :, mid : mid + 1]  # the median (odd length), without overhead
     peak = lines.max(axis=2, keepdims=True)
     weights = np.clip(lines - (bg + 0.3 * (peak - bg)), 0.0, None)
     total = weights.sum(axis=2)
@@ -236,7 +237,9 @@ def block_centroid_px(
     image: NDArray[np.uint8], point_px: FloatArray, half_height_px: int, *, axis: str = "columns"
 ) -> FloatArray | None:
     """:func:`block_centroids_px` for one point; None where the block holds no stripe."""
-    c = block_centroids_px(image, np.asarray(point_px, dtype=np.float64).reshape(1, 2), half_height_px, axis=axis)
+    c = block_centroids_px(
+        image, np.asarray(point_px, dtype=np.float64).reshape(1, 2), half_height_px, axis=axis
+    )
     return None if not np.all(np.isfinite(c[0])) else c[0]
 
 
@@ -256,45 +259,60 @@ def _undistorted_to_pixels(rig: StereoRig, side: str, und_px: FloatArray) -> Flo
     return cam.normalized_to_pixels(np.column_stack([nx, ny]))
 
 
-def epipolar_crossings(
-    rig: StereoRig,
-    points_px: FloatArray,
+_IDEAL: dict[int, tuple[StereoRig, StereoRig]] = {}
+
+
+def ideal_rig(rig: StereoRig) -> StereoRig:
+    """The rig's distortion-free twin: same K, R, T, zero distortion, for undistorted pixel coordinates.
+
+    Matching runs in undistorted pixels; undistorting every stripe centre once and then using this twin for
+    epipolar lines, triangulation, rays and projection avoids the iterative undistortion at every step.
+    """
+    hit = _IDEAL.get(id(rig))
+    if hit is not None and hit[0] is rig:
+        return hit[1]
+    twin = StereoRig(
+        PinholeCamera(rig.left.K, np.zeros(5), rig.left.image_size_px),
+        PinholeCamera(rig.right.K, np.zeros(5), rig.right.image_size_px),
+        rig.R,
+        rig.T,
+    )
+    if len(_IDEAL) > 16:
+        _IDEAL.clear()
+    _IDEAL[id(rig)] = (rig, twin)
+    return twin
+
+
+def crossings_undistorted(
+    ideal: StereoRig,
+    src_und: FloatArray,
     from_side: str,
-    other: StripeCurve,
+    und: FloatArray,
     *,
-    prior_px: FloatArray | None = None,
+    prior_und: FloatArray | None = None,
     radius_px: float = 1.5,
     prior_radius_px: float = 4.0,
     cluster_px: float = 5.0,
 ) -> tuple[FloatArray, NDArray[np.int64]]:
-    """Where each point's epipolar line crosses the other image's stripe (distorted pixels there).
-
-    The other image's centres within ``radius_px`` of the line are fitted by a line (weighted principal
-    axis) and intersected with the epipolar line, in undistorted pixels. Returns (crossings, counts):
-    ``counts`` 0 means no crossing (row NaN), 2 an ambiguous one (centres near the line spread over more
-    than ``cluster_px`` along it: the line meets the stripe twice; row NaN) unless ``prior_px`` (a predicted
-    position, e.g. from the laser plane) selects the centres within ``prior_radius_px`` of it.
-    """
-    n = len(points_px)
+    """:func:`epipolar_crossings` on undistorted pixels: ``src_und`` in ``from_side``, centres ``und`` in the
+    other image, all through the distortion-free ``ideal`` rig. Returns undistorted crossings."""
+    n = len(src_und)
     out = np.full((n, 2), np.nan)
     counts = np.zeros(n, dtype=np.int64)
-    if n == 0 or len(other) < 2:
+    if n == 0 or len(und) < 2:
         return out, counts
-    other_side = "right" if from_side == "left" else "left"
-    lines = rig.epipolar_lines(points_px, from_side)  # n x 3, unit normals, other's undistorted pixels
-    und = rig.camera(other_side).undistort_points(other.points_px)  # m x 2
+    lines = ideal.epipolar_lines(src_und, from_side)  # n x 3, unit normals
     # Signed distances of every centre to every line, kept sparse: only centres within radius_px count.
     d = (lines[:, :2] @ und.T + lines[:, 2:3]).astype(np.float32)  # n x m (px)
     rows, cols = np.nonzero(np.abs(d) < radius_px)
     wv = 1.0 - np.abs(d[rows, cols]).astype(np.float64) / radius_px
-    if prior_px is not None:
-        prior_und = rig.camera(other_side).undistort_points(prior_px)
+    if prior_und is not None:
         near = np.sum((und[cols] - prior_und[rows]) ** 2, axis=1) <= prior_radius_px**2
         rows, cols, wv = rows[near], cols[near], wv[near]
     ux, uy = und[cols, 0], und[cols, 1]
 
     def acc(values: FloatArray) -> FloatArray:
-        out_: FloatArray = np.bincount(rows, weights=values, minlength=n)
+        out_: FloatArray = np.bincount(rows, weights=values, minlength=n).astype(np.float64)
         return out_
 
     total = acc(wv)
@@ -320,9 +338,48 @@ def epipolar_crossings(
     enough = support >= 2
     good = has & enough & single & well & (np.abs(tau) <= 2.0 * radius_px + 2.0)
     counts = np.where(good, 1, np.where(has & enough & ~single, 2, 0)).astype(np.int64)
-    if np.any(good):
-        out[good] = _undistorted_to_pixels(rig, other_side, hit[good])
+    out[good] = hit[good]
     return out, counts
+
+
+def epipolar_crossings(
+    rig: StereoRig,
+    points_px: FloatArray,
+    from_side: str,
+    other: StripeCurve,
+    *,
+    prior_px: FloatArray | None = None,
+    radius_px: float = 1.5,
+    prior_radius_px: float = 4.0,
+    cluster_px: float = 5.0,
+) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Where each point's epipolar line crosses the other image's stripe (distorted pixels there).
+
+    The other image's centres within ``radius_px`` of the line are fitted by a line (weighted principal
+    axis) and intersected with the epipolar line, in undistorted pixels. Returns (crossings, counts):
+    ``counts`` 0 means no crossing (row NaN), 2 an ambiguous one (centres near the line spread over more
+    than ``cluster_px`` along it: the line meets the stripe twice; row NaN) unless ``prior_px`` (a predicted
+    position, e.g. from the laser plane) selects the centres within ``prior_radius_px`` of it.
+    """
+    other_side = "right" if from_side == "left" else "left"
+    pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0 or len(other) < 2:
+        return np.full((len(pts), 2), np.nan), np.zeros(len(pts), dtype=np.int64)
+    cam_other = rig.camera(other_side)
+    hits, counts = crossings_undistorted(
+        ideal_rig(rig),
+        rig.camera(from_side).undistort_points(pts),
+        from_side,
+        cam_other.undistort_points(other.points_px),
+        prior_und=None if prior_px is None else cam_other.undistort_points(prior_px),
+        radius_px=radius_px,
+        prior_radius_px=prior_radius_px,
+        cluster_px=cluster_px,
+    )
+    good = counts == 1
+    if np.any(good):
+        hits[good] = _undistorted_to_pixels(rig, other_side, hits[good])
+    return hits, counts
 
 
 @dataclass
@@ -356,7 +413,10 @@ def empty_cloud() -> StripeCloud:
 def ray_plane_points(
     rig: StereoRig, pts_px: FloatArray, side: str, origin: FloatArray, normal: FloatArray
 ) -> FloatArray:
-    """Where the viewing rays of ``side``'s pixels meet the plane (left camera frame, mm)."""
+    """Where the viewing rays of ``side``'s pixels meet the plane (left camera frame, mm).
+
+    ``rig`` may be the distortion-free twin (:func:`ideal_rig`) with undistorted pixels.
+    """
     rays = rig.camera(side).rays(pts_px)
     if side == "left":
         centre = np.zeros(3)
@@ -390,7 +450,7 @@ def triangulate_stripes(
     agree_px: float = 1.5,
     monocular: bool = True,
 ) -> StripeCloud:
-    """Stereo-match two stripes through their epipolar crossings, triangulate, and complete by the laser plane.
+    """Stereo-match two stripes along their epipolar lines, triangulate, and complete them by the laser plane.
 
     1. Unambiguous crossings (both directions) are triangulated and fix the laser plane (trimmed fit).
     2. Ambiguous crossings are re-matched with the crossing nearest to the plane's prediction.
@@ -399,80 +459,81 @@ def triangulate_stripes(
        crossings along a stripe that runs with the epipolar line fail one of the two).
     4. With ``monocular``, every remaining centre is placed on the plane along its own ray, if the other
        image has a stripe centre within ``agree_px`` of where that point projects.
+
+    All of it runs in undistorted pixels: each image's centres are undistorted once.
     """
     from station.measure.toes import fit_plane  # toes -> bead only; imported here to keep layers flat
 
     if len(left) < 2 or len(right) < 2:
         return empty_cloud()
+    ideal = ideal_rig(rig)
+    und_l = rig.left.undistort_points(left.points_px)
+    und_r = rig.right.undistort_points(right.points_px)
     n_left = len(left)
-    hits_r, n_l = epipolar_crossings(rig, left.points_px, "left", right)
-    hits_l, n_r = epipolar_crossings(rig, right.points_px, "right", left)
-    pl = np.vstack([left.points_px, hits_l])
-    pr = np.vstack([hits_r, right.points_px])
+    hits_r, n_l = crossings_undistorted(ideal, und_l, "left", und_r)
+    hits_l, n_r = crossings_undistorted(ideal, und_r, "right", und_l)
+    ul = np.vstack([und_l, hits_l])
+    ur = np.vstack([hits_r, und_r])
     counts = np.concatenate([n_l, n_r])
-    from_left = np.arange(len(pl)) < n_left
+    from_left = np.arange(len(ul)) < n_left
     ok = counts == 1
     if np.sum(ok) < 3:
         return empty_cloud()
-    pts = np.full((len(pl), 3), np.nan)
-    pts[ok] = rig.triangulate(pl[ok], pr[ok])
+    pts = np.full((len(ul), 3), np.nan)
+    pts[ok] = ideal.triangulate(ul[ok], ur[ok])
     origin, normal, inl = fit_plane(pts[ok], plane_tol_mm)
     dist_inl = np.abs((pts[ok][inl] - origin) @ normal)
     sigma = float(1.4826 * np.median(dist_inl)) if len(dist_inl) else plane_tol_mm
     tol = float(np.clip(4.0 * sigma, 0.01, plane_tol_mm))
-    # 2. ambiguous crossings, with the plane's prediction as the prior
-    seeds = (
-        ("left", left, right, np.nonzero(n_l > 1)[0], 0),
-        ("right", right, left, np.nonzero(n_r > 1)[0], n_left),
+    # 1b. the plane's prediction of every centre's partner (ray -> plane -> other camera)
+    seed_und = np.where(from_left[:, None], ul, ur)
+    plane_pts = np.vstack(
+        [
+            ray_plane_points(ideal, seed_und[:n_left], "left", origin, normal),
+            ray_plane_points(ideal, seed_und[n_left:], "right", origin, normal),
+        ]
     )
-    for side, own, other, amb, base in seeds:
+    pred_l, pred_r = ideal.project(plane_pts)
+    # 2. ambiguous crossings, with the plane's prediction as the prior
+    for side, amb, base in (("left", np.nonzero(n_l > 1)[0], 0), ("right", np.nonzero(n_r > 1)[0], n_left)):
         if len(amb) == 0:
             continue
-        prior_3d = ray_plane_points(rig, own.points_px[amb], side, origin, normal)
-        prior = rig.project(prior_3d)[1 if side == "left" else 0]
-        hits, found = epipolar_crossings(rig, own.points_px[amb], side, other, prior_px=prior)
         idx = base + amb
+        src, other_und = (und_l, und_r) if side == "left" else (und_r, und_l)
+        prior = pred_r[idx] if side == "left" else pred_l[idx]
+        hits, found = crossings_undistorted(ideal, src[amb], side, other_und, prior_und=prior)
         if side == "left":
-            pr[idx] = hits
+            ur[idx] = hits
         else:
-            pl[idx] = hits
+            ul[idx] = hits
         fix = idx[found == 1]
         counts[fix] = 1
         if len(fix):
-            pts[fix] = rig.triangulate(pl[fix], pr[fix])
+            pts[fix] = ideal.triangulate(ul[fix], ur[fix])
     # 3. keep the stereo points that agree with the plane
     keep = counts == 1
+    partner = np.where(from_left[:, None], ur, ul)
+    predicted = np.where(from_left[:, None], pred_r, pred_l)
     with np.errstate(invalid="ignore"):
         keep &= np.all(np.isfinite(pts), axis=1)
         keep &= np.abs((pts - origin) @ normal) <= tol
-    seed_px = np.where(from_left[:, None], pl, pr)
-    plane_pts = np.vstack(
-        [
-            ray_plane_points(rig, seed_px[:n_left], "left", origin, normal),
-            ray_plane_points(rig, seed_px[n_left:], "right", origin, normal),
-        ]
-    )
-    pred_l, pred_r = rig.project(plane_pts)
-    partner = np.where(from_left[:, None], pr, pl)
-    predicted = np.where(from_left[:, None], pred_r, pred_l)
-    with np.errstate(invalid="ignore"):
         keep &= np.linalg.norm(partner - predicted, axis=1) <= agree_px
-    mono = np.zeros(len(pl), dtype=bool)
+    mono = np.zeros(len(ul), dtype=bool)
     if monocular:
         # 4. the rest along their own rays, verified in the other image
         rest_l = np.nonzero(~keep & from_left)[0]
         rest_r = np.nonzero(~keep & ~from_left)[0]
         if len(rest_l):
-            idx = rest_l[_nearest_px(pred_r[rest_l], right.points_px) <= agree_px]
-            pts[idx], pr[idx], mono[idx] = plane_pts[idx], pred_r[idx], True
+            idx = rest_l[_nearest_px(pred_r[rest_l], und_r) <= agree_px]
+            pts[idx], ur[idx], mono[idx] = plane_pts[idx], pred_r[idx], True
         if len(rest_r):
-            idx = rest_r[_nearest_px(pred_l[rest_r], left.points_px) <= agree_px]
-            pts[idx], pl[idx], mono[idx] = plane_pts[idx], pred_l[idx], True
+            idx = rest_r[_nearest_px(pred_l[rest_r], und_l) <= agree_px]
+            pts[idx], ul[idx], mono[idx] = plane_pts[idx], pred_l[idx], True
     final = keep | mono
     return StripeCloud(
         pts[final],
-        pl[final],
-        pr[final],
+        _undistorted_to_pixels(rig, "left", ul[final]),
+        _undistorted_to_pixels(rig, "right", ur[final]),
         from_left[final],
         mono[final],
         origin,

@@ -188,24 +188,33 @@ def analyse_section(
     flags: list[str] = []
 
     # --- substrate: points outside the bead zone, refitted on those near the line
+    seeded = initial_keypoints_mm is not None
     if initial_keypoints_mm is not None:
         k = (initial_keypoints_mm - origin) @ axis_s
         s_left, s_right = float(min(k[D], k[B])), float(max(k[E], k[C]))
         margin = 0.15 * max(s_right - s_left, 0.5) + 0.1
         outside = (s < s_left - margin) | (s > s_right + margin)
-    else:
+        if np.sum(outside) < 4:
+            seeded = False
+    if not seeded:
+        # No seed zone: the bead is what stands up from the line. Fit, keep the lower 60 %, refit, a few
+        # times, so the line settles on the substrate however much of the stripe the bead takes.
         outside = np.ones(len(s), dtype=bool)
-    if np.sum(outside) < 4:
-        outside = np.ones(len(s), dtype=bool)
+        for _ in range(4):
+            coef = _polyfit(s[outside], r[outside], cfg.substrate_degree)
+            res = r - np.polyval(coef, s)
+            outside = res <= np.percentile(res[outside], 60.0)
     noise = cfg.noise_floor_mm
     coef = _polyfit(s[outside], r[outside], cfg.substrate_degree)
     for _ in range(4):
         res = r - np.polyval(coef, s)
-        noise = max(1.4826 * float(np.median(np.abs(res[outside] - np.median(res[outside])))), cfg.noise_floor_mm)
-        near = outside & (np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm))
-        # without a seed zone, the bead is what stands up: trim asymmetrically
-        if initial_keypoints_mm is None:
-            near = np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm)
+        noise = max(
+            1.4826 * float(np.median(np.abs(res[outside] - np.median(res[outside])))), cfg.noise_floor_mm
+        )
+        near = np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm)
+        if seeded:
+            near &= outside
+        else:
             outside = near
         if np.sum(near) < 4:
             break
@@ -232,8 +241,15 @@ def analyse_section(
     toes: list[float] = []
     for outward, side_name in ((-1, "left"), (1, "right")):
         idx = np.arange(i_apex, -1, -1) if outward < 0 else np.arange(i_apex, len(s))
-        toe = _flank_toe(s[idx], height[idx], low=lo, high=hi, floor=2.0 * noise, blur_mm=cfg.blur_mm,
-                         exclusion_blurs=cfg.exclusion_blurs)
+        toe = _flank_toe(
+            s[idx],
+            height[idx],
+            low=lo,
+            high=hi,
+            floor=2.0 * noise,
+            blur_mm=cfg.blur_mm,
+            exclusion_blurs=cfg.exclusion_blurs,
+        )
         if toe is None:
             flags.append(f"{side_name}_toe_not_found")
             toe = float(s[idx[-1]])
@@ -273,8 +289,12 @@ def analyse_section(
     return section
 
 
-def _to3d(origin: FloatArray, axis_s: FloatArray, axis_r: FloatArray, s: FloatArray, r: FloatArray) -> FloatArray:
-    out: FloatArray = origin[None, :] + np.asarray(s)[:, None] * axis_s[None, :] + np.asarray(r)[:, None] * axis_r[None, :]
+def _to3d(
+    origin: FloatArray, axis_s: FloatArray, axis_r: FloatArray, s: FloatArray, r: FloatArray
+) -> FloatArray:
+    out: FloatArray = (
+        origin[None, :] + np.asarray(s)[:, None] * axis_s[None, :] + np.asarray(r)[:, None] * axis_r[None, :]
+    )
     return out
 
 

@@ -106,7 +106,8 @@ def seam_plot_png(
         ys = [r[metric] for r in rows]
         xs_ok = [(x, y, r["verdict"]) for x, y, r in zip(s, ys, rows, strict=True) if y is not None]
         if xs_ok:
-            ax.plot([p[0] for p in xs_ok], [p[1] for p in xs_ok], color="#333333", lw=0.8)
+            line = np.array([np.nan if y is None else y for y in ys], dtype=float)
+            ax.plot(s, line, color="#333333", lw=0.8)  # broken where nothing was measured
             ax.scatter(
                 [p[0] for p in xs_ok],
                 [p[1] for p in xs_ok],

@@ -249,6 +249,11 @@ class RunEngine:
 
     def _loop(self, moves: list[Move], worker: MeasureWorker) -> None:
         m = self.ctx.plan.recipe.motion
+        outs = self.ctx.config.config.outputs
+        start_outputs = {outs.part_ok: False, outs.part_nok: False}
+        if outs.busy:
+            start_outputs[outs.busy] = True
+        self.board.set_outputs(start_outputs)  # the PLC sees the inspection running, no verdict yet
         without_frames = 0
         last: tuple[FloatArray, int, int | None] | None = None
         for move in moves:
@@ -527,13 +532,12 @@ class RunEngine:
         defects = find_defects(sections, self.ctx.plan.pitch_by_seam())
         guard("store defects", lambda: self.store.replace_defects(run_id, defects))
         verdict, reason = None, outcome.value
+        outs = self.ctx.config.config.outputs
+        end_outputs = {outs.busy: False} if outs.busy else {}
         if outcome == Outcome.COMPLETED and not self.ctx.dry_run:
             verdict, reason = part_verdict(sections, len(self.ctx.plan.sections))
-            outs = self.ctx.config.config.outputs
-            guard(
-                "PLC outputs",
-                lambda: self.board.set_outputs({outs.part_ok: verdict == OK, outs.part_nok: verdict != OK}),
-            )
+            end_outputs |= {outs.part_ok: verdict == OK, outs.part_nok: verdict != OK}
+        guard("PLC outputs", lambda: self.board.set_outputs(end_outputs))
         cause: dict[str, Any] | None = None
         if cause_exc is not None:
             cause = (

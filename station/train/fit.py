@@ -144,7 +144,11 @@ def fit(
     config: FitConfig,
     progress: Callable[[str, int, int, dict[str, float]], None] | None = None,
 ) -> FitResult:
-    """SGD over shuffled batches; ``progress(stage, step, total_steps, info)`` is called every 20 steps."""
+    """SGD over shuffled batches.
+
+    ``progress(stage, step, total_steps, info)`` is called every 20 steps and at the end of every epoch
+    (then ``info`` has ``epoch_end`` and the validation figures).
+    """
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     weights = TASK_WEIGHTS[stage]
@@ -194,6 +198,21 @@ def fit(
                 "lm_mse": float("nan"),
             }
         )
+        if progress is not None:
+            progress(
+                stage,
+                step,
+                total_steps,
+                {
+                    "epoch": epoch + 1,
+                    "epoch_end": 1.0,
+                    "loss": running / steps_per_epoch,
+                    "val_acc": v["cls_acc"],
+                    "val_recall": v["recall"],
+                    "val_box": v["box_mse"],
+                    "val_lm": v["lm_mse"],
+                },
+            )
         result.history.append(
             EpochStats(
                 epoch + 1,

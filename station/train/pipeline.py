@@ -231,6 +231,13 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             task = progress.add_task(f"{stage}: train", total=steps, info="")
 
             def on_step(stage: str, step: int, total: int, info: dict[str, float], task: Any = task) -> None:
+                if "epoch_end" in info:
+                    progress.console.log(
+                        f"{stage} epoch {int(info['epoch'])}: loss {info['loss']:.4f}"
+                        f" val acc {info['val_acc']:.4f} recall {info['val_recall']:.4f}"
+                        f" box {info['val_box']:.4f} lm {info['val_lm']:.5f}"
+                    )
+                    return
                 progress.update(
                     task,
                     completed=step,

@@ -82,6 +82,15 @@ def test_close_switches_the_laser_off(emulator: IOBoardEmulator) -> None:
         board.status()
 
 
+def test_detach_leaves_the_laser_to_the_watchdog(emulator: IOBoardEmulator) -> None:
+    board = SerialIOBoard(emulator.url, heartbeat_ms=50, watchdog_ms=200)
+    board.set_laser(True, 100.0)
+    board.detach()  # what `station io laser on` does before the process exits
+    assert emulator.laser_on
+    assert wait_until(lambda: not emulator.laser_on, timeout_s=3.0)
+    assert emulator.watchdog_trips and "watchdog" in emulator.faults
+
+
 def test_heartbeats_keep_the_watchdog_quiet(emulator: IOBoardEmulator) -> None:
     with connected_board(emulator, heartbeat_ms=30, watchdog_ms=400) as board:
         board.set_laser(True, 50.0)

@@ -34,7 +34,9 @@ def _wait_for(cond: Callable[[], bool], timeout_s: float = 3.0) -> bool:
     return True
 
 
-def _move_in_background(robot: URRobot, dx_mm: float, speed_mm_s: float = 100.0) -> tuple[threading.Thread, list]:
+def _move_in_background(
+    robot: URRobot, dx_mm: float, speed_mm_s: float = 100.0
+) -> tuple[threading.Thread, list]:
     target = robot.pose().tcp2base.copy()
     target[0, 3] += dx_mm
     failures: list[BaseException] = []
@@ -116,6 +118,7 @@ def test_script_crash_during_a_move(ur_sim: URControllerSim, robot: URRobot) -> 
 
 
 def test_never_playing_after_a_restart_is_a_device_error(ur_sim: URControllerSim, robot: URRobot) -> None:
+    robot.timeout_s = 1.0  # how long acknowledge_stop waits for the script to play
     ur_sim.inject("never_playing")
     ur_sim.inject("script_crash")
     assert _wait_for(lambda: not robot.program_running())
@@ -128,14 +131,12 @@ def test_never_playing_after_a_restart_is_a_device_error(ur_sim: URControllerSim
 
 def test_never_ready_makes_moves_fail(ur_sim: URControllerSim, robot: URRobot) -> None:
     ur_sim.inject("never_ready")
+    time.sleep(0.1)  # several stream periods, so the client's copy of the handshake word is 0 too
     before = ur_sim.tcp2base_now()
     target = robot.pose().tcp2base.copy()
     target[2, 3] += 20.0
     with pytest.raises(DeviceError):
-        try:
-            robot.move_linear(target, 100.0, 1000.0)  # the client gives up waiting for ready after 3-4 s
-        finally:
-            print("STDERR", list(robot._stderr_tail), ur_sim.events)
+        robot.move_linear(target, 100.0, 1000.0)  # the client gives up waiting for ready after 3-4 s
     np.testing.assert_allclose(ur_sim.tcp2base_now(), before, atol=1e-9)
 
 
@@ -198,7 +199,7 @@ def test_control_drop_crashes_only_the_child_and_reconnect_recovers(
 
 
 def test_control_drop_with_refusal_window_then_reconnect(ur_sim: URControllerSim, robot: URRobot) -> None:
-    ur_sim.inject("drop_connection", target="control", refuse_s=3.0)
+    ur_sim.inject("drop_connection", target="control", refuse_s=2.0)
     target = robot.pose().tcp2base.copy()
     target[2, 3] += 10.0
     with pytest.raises((CommError, DeviceError)):
@@ -210,6 +211,7 @@ def test_control_drop_with_refusal_window_then_reconnect(ur_sim: URControllerSim
 
 
 def test_io_drop_is_detected_by_the_output_confirmation(ur_sim: URControllerSim, robot: URRobot) -> None:
+    robot.timeout_s = 1.0  # how long set_digital_out waits for the stream to confirm
     ur_sim.inject("drop_connection", target="io")
     with pytest.raises(CommError, match="not confirmed"):
         robot.set_digital_out(5, True)
@@ -239,7 +241,10 @@ def test_refused_connections_fail_a_bounded_connect(ur_sim: URControllerSim) -> 
 
 @pytest.mark.parametrize(
     ("kind", "params", "message"),
-    [("remote_control_off", {}, "remote control"), ("not_found", {"variable": "actual_TCP_pose"}, "actual_TCP_pose")],
+    [
+        ("remote_control_off", {}, "remote control"),
+        ("not_found", {"variable": "actual_TCP_pose"}, "actual_TCP_pose"),
+    ],
 )
 def test_connect_time_faults_are_comm_errors(kind: str, params: dict, message: str) -> None:
     with running_sim() as sim:

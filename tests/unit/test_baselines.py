@@ -1,4 +1,4 @@
-"""The full-stripe baseline (Mao et al. style): column centroids over the whole image, then the same section."""
+"""The full-stripe baseline (Mao et al. style): column centroids over the whole image, the same section."""
 
 from __future__ import annotations
 
@@ -12,7 +12,9 @@ from station.measure.baselines.full_stripe import column_centroids, measure_full
 
 def test_column_centroids_follow_a_horizontal_stripe() -> None:
     yy = np.arange(200, dtype=float)[:, None]
-    img = np.clip(10 + 180 * np.exp(-0.5 * (yy - 87.3) ** 2 / 1.5**2) + np.zeros((1, 300)), 0, 255).astype(np.uint8)
+    img = np.clip(10 + 180 * np.exp(-0.5 * (yy - 87.3) ** 2 / 1.5**2) + np.zeros((1, 300)), 0, 255).astype(
+        np.uint8
+    )
     curve = column_centroids(img)
     assert len(curve) == 300
     assert np.allclose(curve.points_px[:, 1], 87.3, atol=0.05)

@@ -128,6 +128,13 @@ def test_pure_translations_are_refused() -> None:
         solve_hand_eye(synthetic_samples(views, rig), BOARD, rig)
 
 
+def test_rotations_too_small_are_refused() -> None:
+    rig = small_rig()
+    views = [look_at_board(BOARD, 350.0, 3.0, az, 0.0) for az in (0.0, 90.0, 180.0, 270.0, 45.0)]
+    with pytest.raises(CalibrationError, match="rotations are too small"):
+        solve_hand_eye(synthetic_samples(views, rig), BOARD, rig)
+
+
 def test_rotations_about_one_axis_only_are_refused() -> None:
     rig = small_rig()
     views = [look_at_board(BOARD, 350.0, 20.0, 0.0, roll) for roll in (-40.0, -20.0, 0.0, 20.0, 40.0, 60.0)]

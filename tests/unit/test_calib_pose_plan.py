@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
@@ -60,8 +58,8 @@ def test_poses_are_ordered_by_nearest_neighbour_in_joint_space() -> None:
     )
 
     def path(poses: list[PlannedPose]) -> float:
-        qs = [Q_START] + [p.q_rad for p in poses]
-        return float(sum(np.linalg.norm(b - a) for a, b in itertools.pairwise(qs)))
+        qs = np.array([Q_START] + [np.asarray(p.q_rad) for p in poses])
+        return float(np.sum(np.linalg.norm(np.diff(qs, axis=0), axis=1)))
 
     shuffled = [plan.poses[i] for i in np.random.default_rng(0).permutation(len(plan.poses))]
     assert path(plan.poses) < path(shuffled)

@@ -7,7 +7,17 @@ import numpy as np
 import pytest
 
 from simulators.optics import Effects, default_rig, head_pose_at, render_pair_at, write_cell_files
-from simulators.world import Bead, Blob, CalibrationBoard, LineSegment, Part, Seam, Substrate, World, board_facing
+from simulators.world import (
+    Bead,
+    Blob,
+    CalibrationBoard,
+    LineSegment,
+    Part,
+    Seam,
+    Substrate,
+    World,
+    board_facing,
+)
 from simulators.world import charuco_board as make_charuco
 from station.calibration.files import load_hand_eye, load_stereo
 from station.geometry import compose, invert, make_transform, transform_points
@@ -98,8 +108,44 @@ def test_cell_files_are_the_true_rig(tmp_path) -> None:  # type: ignore[no-untyp
     tcp2base = make_transform(np.array([3.1, 0.1, -0.2]), [500.0, 100.0, 400.0])
     p_cam = np.array([[1.0, 2.0, 200.0]])
     cam2base = compose(tcp2base, he.cam2tcp)
-    assert np.allclose(transform_points(cam2base, p_cam), transform_points(compose(tcp2base, rig.cam2tcp), p_cam))
+    assert np.allclose(
+        transform_points(cam2base, p_cam), transform_points(compose(tcp2base, rig.cam2tcp), p_cam)
+    )
     # regenerating gives byte-identical files (they are committed)
     again = write_cell_files(tmp_path / "again")
     for key in ("rig", "stereo", "hand_eye"):
         assert paths[key].read_bytes() == again[key].read_bytes()
+
+
+def test_cli_render_writes_a_reproducible_dataset(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from simulators.optics.cli import main
+
+    assert (
+        main(["render", "--out", str(tmp_path / "a"), "--count", "1", "--seed", "4", "--glue", "black"]) == 0
+    )
+    assert main(["render", "--out", str(tmp_path / "b"), "--n", "1", "--seed", "4", "--glue", "black"]) == 0
+    for name in ("000000_left.png", "000000_right.png", "000000.json", "stereo.yaml"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    assert '"count": 1' in capsys.readouterr().out
+    assert (
+        main(
+            ["render", "--out", str(tmp_path / "c"), "--count", "1", "--config", str(tmp_path / "nope.yaml")]
+        )
+        == 2
+    )
+
+
+def test_demo_cell_sections_see_the_seeded_defects() -> None:
+    from simulators.optics import aim_cam2base, aim_tcp2base
+    from simulators.world import demo_cell_world
+
+    world = demo_cell_world()
+    part = world.parts[0]
+    rig = default_rig()
+    quiet = Effects().without_noise()
+    normal = render_pair_at(world, aim_cam2base(part, 30.0, rig), rig, 0, effects=quiet)
+    neck = render_pair_at(world, aim_cam2base(part, 60.0, rig), rig, 0, effects=quiet)
+    gap = render_pair_at(world, aim_cam2base(part, 120.0, rig), rig, 0, effects=quiet)
+    assert normal.truth["bead_present"] and not gap.truth["bead_present"]
+    assert neck.truth["width_mm"] < 0.6 * normal.truth["width_mm"]
+    assert np.allclose(compose(aim_tcp2base(part, 30.0, rig), rig.cam2tcp), aim_cam2base(part, 30.0, rig))

@@ -12,8 +12,16 @@ from station.errors import InputError
 from station.measure.pipeline import BeadMeasurer, PipelineSettings, measure_pair
 
 REQUIRED_KEYS = {
-    "detected", "width_mm", "height_mm", "area_mm2", "keypoints_left_px", "keypoints_right_px",
-    "keypoints_cam_mm", "confidence", "flags", "timing_ms",
+    "detected",
+    "width_mm",
+    "height_mm",
+    "area_mm2",
+    "keypoints_left_px",
+    "keypoints_right_px",
+    "keypoints_cam_mm",
+    "confidence",
+    "flags",
+    "timing_ms",
 }
 
 
@@ -56,8 +64,13 @@ def test_refinement_improves_on_the_raw_cascade(pairs) -> None:  # type: ignore[
         for pair in pairs:
             truth_mm = np.asarray(pair.truth["keypoints_cam_mm"])
             for method in errs:
-                res = measure_pair(pair.left, pair.right, pair.stereo, primed(pair, 2.0, seed),
-                                   PipelineSettings(method=method))
+                res = measure_pair(
+                    pair.left,
+                    pair.right,
+                    pair.stereo,
+                    primed(pair, 2.0, seed),
+                    PipelineSettings(method=method),
+                )
                 errs[method].append(float(np.mean(np.linalg.norm(res.keypoints_cam_mm - truth_mm, axis=1))))
     assert np.mean(errs["refined"]) < 0.7 * np.mean(errs["cascade"])
 
@@ -66,7 +79,7 @@ def test_result_document_is_json_with_the_cli_keys(pairs) -> None:  # type: igno
     pair = pairs[0]
     res = BeadMeasurer(pair.stereo, primed(pair)).measure(pair.left, pair.right)
     doc = json.loads(json.dumps(res.to_dict()))
-    assert REQUIRED_KEYS <= set(doc)
+    assert set(doc) >= REQUIRED_KEYS
     assert len(doc["keypoints_cam_mm"]) == 5 and len(doc["keypoints_left_px"][0]) == 2
     for stage in ("detect_left", "detect_right", "refine", "stripe", "match", "section", "total"):
         assert doc["timing_ms"][stage] >= 0.0
@@ -103,7 +116,12 @@ def test_wrong_image_size_says_what_was_expected(pairs) -> None:  # type: ignore
 
 @pytest.mark.parametrize(
     "bad",
-    [np.zeros((0, 0), np.uint8), np.zeros((1024, 1280), np.float32), None, np.zeros((1024, 1280, 5), np.uint8)],
+    [
+        np.zeros((0, 0), np.uint8),
+        np.zeros((1024, 1280), np.float32),
+        None,
+        np.zeros((1024, 1280, 5), np.uint8),
+    ],
     ids=["empty", "float", "none", "five-channels"],
 )
 def test_unusable_arrays_are_input_errors(pairs, bad) -> None:  # type: ignore[no-untyped-def]

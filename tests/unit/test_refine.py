@@ -23,20 +23,33 @@ VERTICAL_LINE = np.array([1.0, 0.0, 0.0])
 
 def problem(k0: tuple[float, float], centroid: tuple[float, float] | None, h_l: float = 8.0) -> PointProblem:
     k = np.array(k0, dtype=float)
-    return PointProblem(k, VERTICAL_LINE, None if centroid is None else np.array(centroid, float), k - h_l, k + h_l)
+    return PointProblem(
+        k, VERTICAL_LINE, None if centroid is None else np.array(centroid, float), k - h_l, k + h_l
+    )
 
 
 def weighted_cost(p: PointProblem, k: np.ndarray, cfg: RefineSettings, s_epi: float) -> float:
     c = 0.0 if p.centroid is None else float(p.across @ (k - p.centroid)) ** 2 / cfg.sigma_centroid_px**2
-    return float(np.sum((k - p.k0) ** 2)) / cfg.sigma_cnn_px**2 + (float(p.line[:2] @ k) + p.line[2]) ** 2 / s_epi**2 + c
+    return (
+        float(np.sum((k - p.k0) ** 2)) / cfg.sigma_cnn_px**2
+        + (float(p.line[:2] @ k) + p.line[2]) ** 2 / s_epi**2
+        + c
+    )
 
 
 @settings(max_examples=60, deadline=None)
 @given(
-    st.floats(-5, 5), st.floats(-5, 5), st.floats(0.2, 3), st.floats(-0.9, 0.9), st.floats(0.2, 3),
-    st.floats(-3, 3), st.floats(-3, 3),
+    st.floats(-5, 5),
+    st.floats(-5, 5),
+    st.floats(0.2, 3),
+    st.floats(-0.9, 0.9),
+    st.floats(0.2, 3),
+    st.floats(-3, 3),
+    st.floats(-3, 3),
 )
-def test_box_qp_is_exact(b0: float, b1: float, q00: float, r: float, q11: float, lo0: float, lo1: float) -> None:
+def test_box_qp_is_exact(
+    b0: float, b1: float, q00: float, r: float, q11: float, lo0: float, lo1: float
+) -> None:
     q = np.array([[q00, r * np.sqrt(q00 * q11)], [r * np.sqrt(q00 * q11), q11]])
     b = np.array([b0, b1])
     lo, hi = np.array([lo0, lo1]), np.array([lo0 + 1.5, lo1 + 0.7])
@@ -104,7 +117,7 @@ def test_local_undistortion_matches_the_camera_near_its_base() -> None:
     cam = pair.stereo.rig.left
     base = np.array([[100.0, 900.0], [640.0, 512.0]])
     lu = LocalUndistortion(cam, base)
-    p = base + [[5.0, -6.0], [-7.0, 3.0]]
+    p = base + np.array([[5.0, -6.0], [-7.0, 3.0]])
     np.testing.assert_allclose(lu.to_undistorted(p), cam.undistort_points(p), atol=2e-3)
     np.testing.assert_allclose(lu.to_distorted(lu.to_undistorted(p)), p, atol=1e-9)
 
@@ -136,7 +149,14 @@ def test_iteration_count_is_bounded_and_reported(synthetic) -> None:  # type: ig
     rig = synthetic.stereo.rig
     kl = np.asarray(synthetic.truth["keypoints_left_px"]) + 3.0
     kr = np.asarray(synthetic.truth["keypoints_right_px"]) - 3.0
-    res = refine_keypoints(synthetic.left, synthetic.right, rig, kl, kr, rms_px=0.0,
-                           settings=RefineSettings(max_iterations=1, stop_floor_px=1e-9))
+    res = refine_keypoints(
+        synthetic.left,
+        synthetic.right,
+        rig,
+        kl,
+        kr,
+        rms_px=0.0,
+        settings=RefineSettings(max_iterations=1, stop_floor_px=1e-9),
+    )
     assert res.iterations == 1 and not res.converged
     assert res.stop_threshold_px == pytest.approx(1e-9)

@@ -317,7 +317,7 @@ def test_good_part_passes_every_section_and_sets_part_ok(h: Harness) -> None:
     assert len(summary.sections) == 21
     assert {r["verdict"] for r in summary.sections} == {"OK"}
     assert summary.defects == []
-    assert h.board.outputs == {"part_ok": True, "part_nok": False}
+    assert h.board.outputs == {"part_ok": True, "part_nok": False, "busy": False}
     assert all(h.board.laser_during_trigger)
     _laser_off_at_end(h)
     # mapping with cam2tcp and the pose at exposure puts the bead centre on the nominal path
@@ -340,7 +340,7 @@ def test_planted_gap_thin_and_offset_are_found_at_their_seam_positions(h: Harnes
     assert kinds == {("gap", 60.0, 80.0), ("thin", 120.0, 130.0), ("offset", 160.0, 170.0)}
     offsets = [r["offset_mm"] for r in summary.sections if 160 <= r["s_mm"] <= 170]
     assert offsets == pytest.approx([2.0, 2.0])
-    assert h.board.outputs == {"part_ok": False, "part_nok": True}
+    assert h.board.outputs == {"part_ok": False, "part_nok": True, "busy": False}
     thumbs = h.store.artefacts(summary.run_id, "thumbnail")
     assert len(thumbs) == 3 + 2 + 2 and thumbs[0]["data"][:4] == b"\x89PNG"
 

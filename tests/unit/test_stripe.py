@@ -1,4 +1,4 @@
-"""Sub-pixel stripe centres (Steger), the paper's block centroid, epipolar crossings and stripe triangulation."""
+"""Sub-pixel stripe centres (Steger), the paper's block centroid, epipolar crossings, stripe triangulation."""
 
 from __future__ import annotations
 
@@ -76,7 +76,7 @@ def test_black_or_empty_images_give_no_centres() -> None:
 
 
 def test_block_centroid_interpolates_between_columns_on_a_sloping_stripe() -> None:
-    img, n, c = line_image(30.0, 0.0)
+    img, _, _ = line_image(30.0, 0.0)
     for x in (70.0, 70.25, 70.5, 70.8):
         k = block_centroid_px(img, np.array([x, 60.0 + np.tan(np.radians(30.0)) * (x - 80.0) + 2.0]), 8)
         assert k is not None
@@ -131,7 +131,9 @@ def test_triangulated_stripe_lies_on_the_laser_plane(pair) -> None:  # type: ign
     def box(k: np.ndarray) -> tuple[float, float, float, float]:
         return (k[:, 0].min() - 60, k[:, 1].min() - 20, k[:, 0].max() + 60, k[:, 1].max() + 20)
 
-    cloud = triangulate_stripes(rig, extract_centres(pair.left, box(kl)), extract_centres(pair.right, box(kr)))
+    cloud = triangulate_stripes(
+        rig, extract_centres(pair.left, box(kl)), extract_centres(pair.right, box(kr))
+    )
     assert len(cloud.points_mm) > 200
     assert cloud.coverage_left > 0.8 and cloud.coverage_right > 0.8
     world = transform_points(invert(w2l), cloud.points_mm)

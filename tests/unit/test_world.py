@@ -23,7 +23,9 @@ from station.geometry import invert, make_transform, transform_points
 
 
 def l_and_arc_seam() -> Seam:
-    return Seam((LineSegment((0.0, 0.0), (100.0, 0.0)), ArcSegment((100.0, 50.0), 50.0, -math.pi / 2, math.pi / 2)))
+    return Seam(
+        (LineSegment((0.0, 0.0), (100.0, 0.0)), ArcSegment((100.0, 50.0), 50.0, -math.pi / 2, math.pi / 2))
+    )
 
 
 def test_seam_points_and_closest_agree() -> None:
@@ -42,7 +44,12 @@ def test_seam_points_and_closest_agree() -> None:
 
 
 def test_bead_width_and_height_vary_smoothly() -> None:
-    bead = Bead(width_mm=6.0, height_mm=2.0, width_variation=((0.1, 80.0, 0.3),), height_variation=((0.08, 50.0, 1.0),))
+    bead = Bead(
+        width_mm=6.0,
+        height_mm=2.0,
+        width_variation=((0.1, 80.0, 0.3),),
+        height_variation=((0.08, 50.0, 1.0),),
+    )
     s = np.linspace(10.0, 190.0, 2000)
     w, h, _ = bead.profile_at(s, 200.0)
     assert np.all((w > 5.0) & (w < 7.0)) and np.all((h > 1.7) & (h < 2.3))

@@ -17,9 +17,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from station.calibration.files import StereoCalibration
 from station.measure.bead import bead_centre_mm, bead_height_mm, bead_width_mm, cross_section_area_mm2
-from station.measure.pipeline import SectionResult, as_mono_u8, check_size
+from station.measure.pipeline import SectionResult, StereoCalibration, as_mono_u8, check_size
 from station.measure.stripe import SATURATION_LEVEL, StripeCurve, empty_curve, triangulate_stripes
 from station.measure.toes import ToeSettings, analyse_section
 
