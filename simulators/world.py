@@ -390,6 +390,12 @@ class Bead:
         )
         return self.width_mm / 2.0 * amp * blob + shift
 
+    def edge_distance_mm(self, s: FloatArray, d: FloatArray, seam_length_mm: float) -> FloatArray:
+        """Signed in-plane distance to the nearer toe (mm, > 0 on the bead); -inf where there is no bead."""
+        w, h, off = self.profile_at(s, seam_length_mm)
+        out: FloatArray = np.where((h > PRESENT_HEIGHT_MM) & (w > 0.05), w / 2.0 - np.abs(d - off), -np.inf)
+        return out
+
     def thickness(self, s: FloatArray, d: FloatArray, seam_length_mm: float) -> FloatArray:
         """Bead thickness (mm, along part z) at arclength s and lateral distance d."""
         w, h, off = self.profile_at(s, seam_length_mm)
@@ -444,6 +450,16 @@ class Part:
                 out[near] = self.bead.thickness(s[near], d[near], self.seam.length_mm)
         for blob in self.blobs:
             out = np.maximum(out, blob.thickness(x, y))
+        return out
+
+    def glue_edge_mm(self, x: FloatArray, y: FloatArray) -> FloatArray:
+        """Signed in-plane distance (mm) to the edge of the glue: > 0 inside the bead or a blob."""
+        out = np.full(np.shape(x), -np.inf)
+        if self.bead is not None:
+            s, d = self.seam.closest(x, y)
+            out = self.bead.edge_distance_mm(s, d, self.seam.length_mm)
+        for blob in self.blobs:
+            out = np.maximum(out, blob.radius_mm - np.hypot(x - blob.centre_xy[0], y - blob.centre_xy[1]))
         return out
 
     def material_margin_mm(self, x: FloatArray, y: FloatArray) -> FloatArray:

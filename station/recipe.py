@@ -140,6 +140,7 @@ class Segment(_Model):
     to_mm: PositiveFloat
     bead: str | None = Field(default=None, description="name of a bead spec in `beads`")
     bead_expected: bool = True
+    measure: MeasureParams | None = None
 
     @model_validator(mode="after")
     def _ordered(self) -> Segment:
@@ -431,10 +432,12 @@ def resolve_sections(recipe: Recipe) -> list[SectionSpec]:
                 )
             n = n / np.linalg.norm(n)
             bead_name, expected = seam.bead, True
+            measure = seam.measure or recipe.measure
             for seg in seam.segments:
                 if seg.from_mm - 1e-9 <= s <= seg.to_mm + 1e-9:
                     bead_name = seg.bead or seam.bead
                     expected = seg.bead_expected
+                    measure = seg.measure or measure
             out.append(
                 SectionSpec(
                     section_id=f"{seam.id}:{k:03d}",
@@ -449,7 +452,7 @@ def resolve_sections(recipe: Recipe) -> list[SectionSpec]:
                     bead_expected=expected,
                     bead_name=bead_name,
                     bead=recipe.beads[bead_name],
-                    measure=seam.measure or recipe.measure,
+                    measure=measure,
                 )
             )
     return out

@@ -410,6 +410,12 @@ class URRobot:
         q = np.asarray(q_rad, dtype=np.float64).reshape(6)
         self._check_args(speed_rad_s, accel_rad_s2)
         self._check_can_move()
+        if np.any(q < np.array(self.model.q_min_rad)) or np.any(q > np.array(self.model.q_max_rad)):
+            raise InputError(
+                "move_joint target is outside the joint limits",
+                device=DEVICE,
+                detail={"q_rad": q.tolist(), "q_min_rad": list(self.model.q_min_rad)},
+            )
         latest = self.pose()
         q_now = latest.q_rad if latest.q_rad is not None else q
         duration = _trapezoid_s(float(np.abs(q - q_now).max()), speed_rad_s, accel_rad_s2)

@@ -244,9 +244,12 @@ class Worker:
         decel_joint = float(args.get("decel_rad_s2", 2.0))
         if self.c is None or not self.c.isProgramRunning():
             return {"stopped": False}
-        with self._ctrl_lock:
-            ok = self.c.stopL(decel_linear) if self.last_move_kind == "linear" else self.c.stopJ(decel_joint)
-        return {"stopped": bool(ok)}
+        with self._ctrl_lock:  # stopL/stopJ return None in the Python binding
+            if self.last_move_kind == "linear":
+                self.c.stopL(decel_linear)
+            else:
+                self.c.stopJ(decel_joint)
+        return {"stopped": True}
 
     def op_set_tcp(self, args: dict[str, Any]) -> dict[str, Any]:
         self._require_ready()
@@ -301,19 +304,13 @@ class Worker:
             time.sleep(0.01)
 
     def op_close(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Stop sampling; the process exits right after this reply, which closes every socket.
+
+        No client calls here on purpose: ``stopScript`` blocks for seconds on a hung script and the
+        interfaces' ``disconnect()`` sleep 500 ms each. The controller keeps an idle control script, which the
+        next connect replaces (docs/ur-rtde-protocol.md 3.2).
+        """
         self._stop_event.set()
-        # no stopScript here: with a hung script it blocks for seconds, and the controller keeps an idle
-        # control script harmlessly (the next connect replaces it). A running call keeps the lock: then the
-        # process exit closes the sockets instead.
-        if self.c is not None and self._ctrl_lock.acquire(timeout=0.2):
-            try:
-                self.c.disconnect()
-            except RuntimeError:
-                pass
-            finally:
-                self._ctrl_lock.release()
-        # the receive interface is not disconnected: its disconnect() sleeps 500 ms, and the process exits
-        # right after this reply, which closes the socket anyway
         return {}
 
     # ------------------------------------------------------------------ dispatch

@@ -6,6 +6,8 @@ Public API (contract 2 of the team brief; keep these names working):
 - ``write_dataset(out_dir, count, seed, *, glue=None, config=None) -> Path``
 - ``render_pair_at(world, cam2base, rig=None, rng=None, *, effects=None, laser_on=True,
   ambient_fullwell=None) -> RenderedPair`` for the simulated cell (and calibration boards)
+- ``renderer_for(world, rig, effects=None, seed=0)`` -> ``render(cam2base, trigger_id, *, laser_on,
+  laser_power, exposure_scale)`` for the virtual camera (noise fixed per trigger).
 - ``aim_cam2base(part, s_mm, rig)`` / ``aim_tcp2base(...)``: the pose that puts the laser across a seam
   section (a recipe waypoint); ``simulators.world.demo_cell_world()`` is the simulated cell's scene.
 - ``RenderedPair`` (``.left``, ``.right`` uint8 mono, ``.truth`` DESIGN.md 6 dict, ``.stereo``), ``Rig``,
@@ -22,7 +24,7 @@ from simulators.optics.dataset import (
     write_dataset,
 )
 from simulators.optics.effects import GLUE_OPTICS, Effects, GlueOptics
-from simulators.optics.render import TRUTH_KEYS, BoardView, RenderedPair, render_pair_at
+from simulators.optics.render import TRUTH_KEYS, BoardView, RenderedPair, render_pair_at, renderer_for
 from simulators.optics.rig import Rig, RigSpec, build_rig, default_rig, load_rig_spec, write_cell_files
 
 __all__ = [
@@ -45,6 +47,7 @@ __all__ = [
     "random_section_scene",
     "render_pair_at",
     "render_random_section",
+    "renderer_for",
     "write_cell_files",
     "write_dataset",
 ]

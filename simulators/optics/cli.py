@@ -35,7 +35,15 @@ def _render(args: argparse.Namespace) -> int:
 
     glue = None if args.glue == "mixed" else args.glue
     t0 = time.perf_counter()
-    out = write_dataset(args.out, args.count, args.seed, glue=glue, config=_config(args.config))  # type: ignore[arg-type]
+    out = write_dataset(
+        args.out,
+        args.count,
+        args.seed,
+        glue=glue,
+        config=_config(args.config),  # type: ignore[arg-type]
+        start=args.start,
+        workers=args.workers,
+    )
     dt = time.perf_counter() - t0
     print(json.dumps({"out": str(out), "count": args.count, "seed": args.seed, "seconds": round(dt, 3)}))
     return 0
@@ -118,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--count", "--n", dest="count", type=int, required=True, help="number of pairs")
     r.add_argument("--seed", type=int, default=0, help="dataset seed (same seed, same files)")
     r.add_argument("--glue", choices=GLUE_CHOICES, default="mixed", help="glue kind (default: mixed)")
+    r.add_argument("--start", type=int, default=0, help="index of the first pair (split a dataset)")
+    r.add_argument("--workers", type=int, default=1, help="render in this many processes")
     r.add_argument(
         "--config", default=None, help="rig YAML (default: the built-in rig = configs/sim-cell/rig.yaml)"
     )

@@ -180,17 +180,41 @@ def write_dataset(
     *,
     glue: str | None = None,
     config: SectionConfig | None = None,
+    start: int = 0,
+    workers: int = 1,
 ) -> Path:
     """Write ``count`` pairs (NNNNNN_left.png, NNNNNN_right.png, NNNNNN.json) and the true stereo.yaml.
 
-    ``glue=None`` mixes the glue kinds; the same (count, seed) writes the same files.
+    ``glue=None`` mixes the glue kinds; the same (count, seed) writes the same files. Item i always uses
+    ``pair_seed(seed, i)``, so ``start`` lets several processes write disjoint parts of one dataset, and
+    ``workers`` > 1 renders in that many processes (same files as one process).
     """
-    if count < 0:
-        raise InputError(f"count must be >= 0, got {count}")
+    if count < 0 or start < 0:
+        raise InputError(f"count and start must be >= 0, got count={count}, start={start}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rig = _rig_for(config)
     save_stereo(out / "stereo.yaml", rig.stereo)
-    for i in range(count):
-        write_pair(out, i, render_random_section(pair_seed(seed, i), glue=glue, config=config))
+    indices = list(range(start, start + count))
+    if workers <= 1 or count < 2:
+        for i in indices:
+            write_pair(out, i, render_random_section(pair_seed(seed, i), glue=glue, config=config))
+        return out
+    from concurrent.futures import ProcessPoolExecutor
+
+    chunks = [indices[k::workers] for k in range(workers)]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [
+            pool.submit(_write_items, str(out), chunk, seed, glue, config) for chunk in chunks if chunk
+        ]
+        for f in futures:
+            f.result()
     return out
+
+
+def _write_items(
+    out_dir: str, indices: list[int], seed: int, glue: str | None, config: SectionConfig | None
+) -> None:
+    out = Path(out_dir)
+    for i in indices:
+        write_pair(out, i, render_random_section(pair_seed(seed, i), glue=glue, config=config))

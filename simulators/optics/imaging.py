@@ -30,6 +30,21 @@ TEXTURE_TEXELS = 512
 TEXTURE_MM_PER_TEXEL = 0.12
 
 
+@functools.lru_cache(maxsize=1)
+def _normal_lut() -> F32:
+    from scipy.special import ndtri
+
+    return as_f32(ndtri((np.arange(65536) + 0.5) / 65536.0))
+
+
+def fast_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> F32:
+    """Standard normal noise from 16-bit uniforms through the inverse CDF (about 2x faster than
+    ``standard_normal``; quantised to 65536 levels, tails cut at 4.3 sigma: plenty for sensor noise)."""
+    idx = rng.integers(0, 65536, size=shape, dtype=np.uint16)
+    out: F32 = _normal_lut()[idx]
+    return out
+
+
 # ------------------------------------------------------------------------------------------ camera caches
 
 
@@ -215,8 +230,8 @@ def roi_of(img: F32, threshold: float, pad: int) -> tuple[slice, slice] | None:
 
 def speckle(rng: np.random.Generator, shape: tuple[int, int], grain_px: float, contrast: float) -> F32:
     """Multiplicative laser speckle, mean 1: |low-pass complex Gaussian field|^2, partially averaged."""
-    re = rng.standard_normal(shape, dtype=np.float32)
-    im = rng.standard_normal(shape, dtype=np.float32)
+    re = fast_normal(rng, shape)
+    im = fast_normal(rng, shape)
     s = grain_px / 2.0
     re = as_f32(cv2.GaussianBlur(re, (0, 0), s))
     im = as_f32(cv2.GaussianBlur(im, (0, 0), s))
@@ -266,7 +281,7 @@ def sensor_to_dn(
         if effects.read_noise:
             sd += np.float32(spec.read_noise_e**2)
         np.sqrt(sd, out=sd)
-        sd *= rng.standard_normal(e.shape, dtype=np.float32)
+        sd *= fast_normal(rng, e.shape)
         e += sd
     e *= np.float32((255.0 - spec.black_level_dn) / spec.full_well_e)
     if offset_map is not None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -437,21 +438,23 @@ def _glue_layer(
     light_dir_part: FloatArray,
     glue_albedo: float,
     candidates: NDArray[np.bool_],
-) -> tuple[NDArray[np.bool_], F32]:
-    """Where the image sees glue (half resolution) and its shaded albedo.
+    pixel_mm: float,
+) -> tuple[F32, F32]:
+    """Glue coverage (0..1, anti-aliased) and shaded glue albedo per pixel of a low-resolution image.
 
     Per pixel: the bare-substrate hit (qx, qy) is moved back along the viewing ray to the glue's height
-    (two fixed-point steps: parallax of the bead), the glue thickness is evaluated exactly, and its normal by
-    central differences. Only pixels near the glue are evaluated.
+    (two fixed-point steps: parallax of the bead), the coverage comes from the exact signed distance to the
+    glue's edge over the pixel footprint ``pixel_mm``, and the normal from central differences. Only the
+    ``candidates`` are evaluated.
     """
     shape = qx.shape
     x = qx.ravel().astype(np.float64)
     y = qy.ravel().astype(np.float64)
     near = np.flatnonzero(candidates.ravel())
-    mask = np.zeros(x.size, dtype=bool)
+    cover = np.zeros(x.size, np.float32)
     value = np.zeros(x.size, np.float32)
     if len(near) == 0:
-        return mask.reshape(shape), value.reshape(shape)
+        return cover.reshape(shape), value.reshape(shape)
     rx, ry, rz = (r.ravel()[near].astype(np.float64) for r in ray_part)
     back = 1.0 / np.maximum(np.abs(rz), 0.05)
     x0, y0 = x[near], y[near]
@@ -460,14 +463,16 @@ def _glue_layer(
     for _ in range(2):
         xs, ys = x0 - b * back * rx, y0 - b * back * ry
         b = part.bead_thickness(xs, ys)
-    on = b > 0.0
+    edge = part.glue_edge_mm(xs, ys)
+    c = np.clip(0.5 + edge / pixel_mm, 0.0, 1.0)
+    on = c > 0.0
     idx = near[on]
     if len(idx):
         n = part.normals(xs[on], ys[on])
         shade = 0.45 + 0.55 * np.clip(n @ light_dir_part, 0.0, 1.0)
-        mask[idx] = True
+        cover[idx] = c[on]
         value[idx] = glue_albedo * shade
-    return mask.reshape(shape), value.reshape(shape)
+    return cover.reshape(shape), value.reshape(shape)
 
 
 def _ambient_electrons(
@@ -532,30 +537,47 @@ def _ambient_electrons(
         part = world.parts[pi]
         this2part = compose(invert(part.part2base), this2base)
         q = transform_points(this2part, pts)
-        qx, qy = up(q[:, 0]), up(q[:, 1])
         on_part = up((part_obj == pi).astype(np.float64))
         if effects.texture:
             tex = substrate_texture(
                 part.substrate.texture_seed, part.substrate.texture_contrast, part.substrate.brushed
             )
             n_tex = tex.shape[0]
+            qx, qy = up(q[:, 0]), up(q[:, 1])
             fu = as_f32(np.mod(qx / np.float32(TEXTURE_MM_PER_TEXEL), n_tex))
             fv = as_f32(np.mod(qy / np.float32(TEXTURE_MM_PER_TEXEL), n_tex))
             tex_half = as_f32(cv2.remap(tex, fu, fv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
             amb = as_f32(amb * (1.0 + on_part * (tex_half - 1.0)))
         has_glue = part.bead is not None or part.blobs
         if has_glue:
+            # Glue at quarter resolution (0.24 mm per pixel), blended in as a coverage map.
+            qw, qh = (w + 3) // 4, (h + 3) // 4
+            mqx, mqy = _grid_maps(qw, qh, step / 4)
+
+            def up4(grid: FloatArray) -> F32:
+                return as_f32(cv2.remap(grid.reshape(gh, gw).astype(np.float32), mqx, mqy, cv2.INTER_LINEAR))
+
             r_part = rays @ this2part[:3, :3].T
-            ray_half = (up(r_part[:, 0]), up(r_part[:, 1]), up(r_part[:, 2]))
+            ray_q = (up4(r_part[:, 0]), up4(r_part[:, 1]), up4(r_part[:, 2]))
             glue = GLUE_OPTICS[part.bead.glue].albedo if part.bead is not None else 0.3
             light_part = part.part2base[:3, :3].T @ light_base
             # only pixels whose grid cell is within reach of glue (bead reach + parallax + a cell)
             reach = 0.8 * part.max_bead_height_mm() + 2.0 * step * float(np.median(t)) / spec.focal_px
             grid_near = (part.material_margin_mm(q[:, 0], q[:, 1]) < reach) & (part_obj == pi)
-            candidates = up(grid_near.astype(np.float64)) > 0.0
-            mask, glue_val = _glue_layer(part, qx, qy, ray_half, light_part, glue, candidates)
-            mask &= on_part > 0.5
-            amb = np.where(mask, glue_val, amb).astype(np.float32)
+            candidates = up4(grid_near.astype(np.float64)) > 0.0
+            pixel_mm = 4.0 * float(np.median(t)) / spec.focal_px
+            cover_q, glue_val = _glue_layer(
+                part, up4(q[:, 0]), up4(q[:, 1]), ray_q, light_part, glue, candidates, pixel_mm
+            )
+            if np.any(cover_q > 0):
+                cover = as_f32(cv2.resize(cover_q, (hw, hh), interpolation=cv2.INTER_LINEAR))
+                val = as_f32(cv2.resize(glue_val, (hw, hh), interpolation=cv2.INTER_LINEAR))
+                weight = as_f32(
+                    cv2.resize((cover_q > 0).astype(np.float32), (hw, hh), interpolation=cv2.INTER_LINEAR)
+                )
+                # the resized value is diluted by the zeros outside the glue: undo it
+                val = np.where(weight > 1e-3, val / np.maximum(weight, 1e-3), 0.0).astype(np.float32)
+                amb = as_f32(cover * val + (1.0 - cover) * amb)
     amb = as_f32(amb * up(field.astype(np.float64)))
     depth = float(np.median(pts[part_obj >= 0, 2])) if np.any(part_obj >= 0) else spec.focus_distance_mm
     sig2 = spec.psf_sigma_px**2
@@ -762,20 +784,25 @@ def render_pair_at(
     effects: Effects | None = None,
     laser_on: bool = True,
     ambient_fullwell: float | None = None,
+    laser_power: float = 1.0,
+    exposure_scale: float = 1.0,
 ) -> RenderedPair:
     """Render the pair the rig sees with its left camera at ``cam2base`` (laser fixed to the rig).
 
     ``ambient_fullwell`` fixes the mean scene illumination (fraction of full well; calibration images want
-    about 0.5 with the laser off); None draws it from ``effects.ambient_fullwell``.
+    about 0.6 with the laser off); None draws it from ``effects.ambient_fullwell``. ``laser_power`` scales
+    the laser (1 = nominal, e.g. a trigger's laser_power_pct / 100); ``exposure_scale`` scales all light
+    (exposure time relative to nominal).
     """
     rig = rig or default_rig()
     eff = effects if effects is not None else Effects()
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     cam2base = np.asarray(cam2base, dtype=np.float64).reshape(4, 4)
     exposure = float(np.exp(gen.normal(0.0, eff.exposure_jitter))) if eff.exposure_jitter > 0 else 1.0
+    exposure *= laser_power * exposure_scale
     section = None
     light = None
-    if laser_on and world.parts:
+    if laser_on and (world.parts or world.boards):
         stripe = sample_stripe(world, cam2base, rig)
         section = section_truth(world, cam2base, rig, stripe)
         light = _light_samples(world, cam2base, rig, stripe, eff)
@@ -796,7 +823,9 @@ def render_pair_at(
         e = np.zeros((h, w), np.float32)
         bright: tuple[slice, slice] | None = (slice(0, 0), slice(0, 0))
         if level > 0:
-            e += _ambient_electrons(world, cam2base, rig, side, eff, level * spec.full_well_e, gen)
+            e += _ambient_electrons(
+                world, cam2base, rig, side, eff, level * exposure_scale * spec.full_well_e, gen
+            )
             if level > 0.3 or world.boards:
                 bright = None  # bright scenes may saturate anywhere
         if light is not None:
@@ -831,3 +860,37 @@ def render_pair_at(
         boards=_board_views(world, cam2base, rig),
         meta=meta,
     )
+
+
+def renderer_for(
+    world: World,
+    rig: Rig | None = None,
+    *,
+    effects: Effects | None = None,
+    seed: int = 0,
+) -> Callable[..., RenderedPair]:
+    """A render callable for the virtual camera: ``render(cam2base, trigger_id, laser_on=True,
+    laser_power=1.0, exposure_scale=1.0)``; the noise of each trigger is fixed by (seed, trigger_id)."""
+    r = rig or default_rig()
+
+    def render(
+        cam2base: FloatArray,
+        trigger_id: int = 0,
+        *,
+        laser_on: bool = True,
+        laser_power: float = 1.0,
+        exposure_scale: float = 1.0,
+    ) -> RenderedPair:
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(trigger_id), 0xCA11]))
+        return render_pair_at(
+            world,
+            cam2base,
+            r,
+            rng,
+            effects=effects,
+            laser_on=laser_on,
+            laser_power=laser_power,
+            exposure_scale=exposure_scale,
+        )
+
+    return render

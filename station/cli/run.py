@@ -138,7 +138,7 @@ def summary_doc(summary: Any, report: dict[str, Any] | None) -> dict[str, Any]:
 def _run(args: argparse.Namespace) -> int:
     from station.cli._output import emit_json
     from station.cli.version import versions
-    from station.config import load_config
+    from station.config import load_config, resolved_devices
     from station.recipe import read_recipe
     from station.results.report import build_report
     from station.results.store import Store
@@ -171,6 +171,9 @@ def _run(args: argparse.Namespace) -> int:
             )
         measurer, model_dir = build_measurer(loaded, stereo)
         devices = open_devices(loaded.config)
+        for kind, dev in resolved_devices(loaded.config).items():
+            params = ", ".join(f"{k}={v}" for k, v in dev["params"].items())
+            print(f"{kind:9s} {dev['class']} ({params})", file=out)
         versions_doc = versions() | {"models": model_facts(model_dir)}
         ctx = RunContext(
             parsed,

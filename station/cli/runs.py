@@ -25,11 +25,11 @@ def _run(args: argparse.Namespace) -> int:
     if latch:
         print(f"SAFETY STOP LATCHED since {latch['set_at']}: {latch.get('message')} (station ack)")
     print(
-        f"{'run':>4s}  {'started':24s}  {'recipe':20s}  {'part':14s}  {'state':11s}  {'verdict':7s}  sections"
+        f"{'run':>4s}  {'started':29s}  {'recipe':20s}  {'part':14s}  {'state':11s}  {'verdict':7s}  sections"
     )
     for r in rows:
         print(
-            f"{r.id:4d}  {r.started_at:24s}  {r.recipe_name[:20]:20s}  {r.part_id[:14]:14s}  {r.state:11s}  "
+            f"{r.id:4d}  {r.started_at:29s}  {r.recipe_name[:20]:20s}  {r.part_id[:14]:14s}  {r.state:11s}  "
             f"{r.verdict or '-':7s}  {r.sections_planned}"
             + (f"  (resumes {r.resumed_from})" if r.resumed_from else "")
         )

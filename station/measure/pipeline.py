@@ -38,7 +38,7 @@ from station.measure.stripe import (
     stripe_axis,
     triangulate_stripes,
 )
-from station.measure.toes import Section, ToeSettings, analyse_section
+from station.measure.toes import Section, ToeSettings, safe_analyse_section
 
 METHODS = ("ours", "refined", "cascade")
 
@@ -90,6 +90,7 @@ class PipelineSettings:
     saturated_fraction: float = 0.25  # more stripe points than this saturated: "saturation"
     disagreement_px: float = 4.0  # median epipolar distance of the raw cascade pairs above this
     min_stripe_points: int = 15
+    mono_agree_px: float = 0.7  # a single-camera (ray x laser plane) point must land this near a centre
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -257,6 +258,17 @@ class BeadMeasurer:
         right = as_mono_u8(right_image, "right")
         check_size(left, self.calibration, "left")
         check_size(right, self.calibration, "right")
+        with np.errstate(all="ignore"):
+            try:
+                return self._measure(left, right)
+            except (np.linalg.LinAlgError, FloatingPointError) as exc:
+                # A numerically degenerate frame (noise, a few collinear centres): a result, not a traceback.
+                failed = SectionResult(detected=False, method=cfg.method, flags=["measurement_failed"])
+                failed.detections = {"error": f"{type(exc).__name__}: {exc}"}
+                return failed
+
+    def _measure(self, left: NDArray[np.uint8], right: NDArray[np.uint8]) -> SectionResult:
+        cfg = self.settings
         clock = _Clock()
         det_l = _best(self.detector.detect(left), cfg.min_score)
         clock.lap("detect_left")
@@ -330,14 +342,18 @@ class BeadMeasurer:
         )
         clock.lap("stripe")
         flags += self._stripe_flags(curve_l, curve_r)
-        cloud = triangulate_stripes(self.rig, curve_l, curve_r, plane_tol_mm=cfg.toes.plane_tol_mm)
+        cloud = triangulate_stripes(
+            self.rig, curve_l, curve_r, plane_tol_mm=cfg.toes.plane_tol_mm, mono_agree_px=cfg.mono_agree_px
+        )
         clock.lap("match")
         section = None
         if len(cloud.points_mm) >= cfg.min_stripe_points:
             toe_cfg = replace(cfg.toes, blur_mm=self._blur_mm(cloud, curve_l, curve_r))
-            section = analyse_section(cloud.points_mm, initial_keypoints_mm=kp_paper_mm, settings=toe_cfg)
+            section = safe_analyse_section(
+                cloud.points_mm, initial_keypoints_mm=kp_paper_mm, settings=toe_cfg
+            )
         clock.lap("section")
-        if section is None or "no_bead_in_profile" in section.flags:
+        if section is None or not np.all(np.isfinite(section.keypoints_mm)):
             if section is not None:
                 flags += section.flags
             if min(len(curve_l), len(curve_r)) < cfg.min_stripe_points:

@@ -449,6 +449,7 @@ def triangulate_stripes(
     plane_tol_mm: float = 0.08,
     agree_px: float = 1.5,
     monocular: bool = True,
+    mono_agree_px: float = 0.7,
 ) -> StripeCloud:
     """Stereo-match two stripes along their epipolar lines, triangulate, and complete them by the laser plane.
 
@@ -458,7 +459,7 @@ def triangulate_stripes(
        crossing agrees with the plane's prediction within ``agree_px`` (glints, secondary reflections and
        crossings along a stripe that runs with the epipolar line fail one of the two).
     4. With ``monocular``, every remaining centre is placed on the plane along its own ray, if the other
-       image has a stripe centre within ``agree_px`` of where that point projects.
+       image has a stripe centre within ``mono_agree_px`` of where that point projects.
 
     All of it runs in undistorted pixels: each image's centres are undistorted once.
     """
@@ -524,10 +525,10 @@ def triangulate_stripes(
         rest_l = np.nonzero(~keep & from_left)[0]
         rest_r = np.nonzero(~keep & ~from_left)[0]
         if len(rest_l):
-            idx = rest_l[_nearest_px(pred_r[rest_l], und_r) <= agree_px]
+            idx = rest_l[_nearest_px(pred_r[rest_l], und_r) <= mono_agree_px]
             pts[idx], ur[idx], mono[idx] = plane_pts[idx], pred_r[idx], True
         if len(rest_r):
-            idx = rest_r[_nearest_px(pred_l[rest_r], und_l) <= agree_px]
+            idx = rest_r[_nearest_px(pred_l[rest_r], und_l) <= mono_agree_px]
             pts[idx], ul[idx], mono[idx] = plane_pts[idx], pred_l[idx], True
     final = keep | mono
     return StripeCloud(

@@ -31,6 +31,7 @@ class ToeSettings:
     band_low_fraction: float = 0.04  # ... or at this fraction of the bead height, whichever is higher
     band_high_fraction: float = 0.5
     blur_mm: float = 0.1  # image blur (stripe width + smoothing) in the section plane; the pipeline sets it
+    gap_min_mm: float = 0.25  # a stretch without stripe longer than this (and 4 blurs) next to a toe is a gap
     exclusion_blurs: float = 1.5  # flank points nearer the toe than this many blurs are rounded by the blur
     min_side_mm: float = 0.4  # a substrate side shorter than this is "not visible"
     noise_floor_mm: float = 0.004
@@ -220,11 +221,11 @@ def analyse_section(
             break
         coef = _polyfit(s[near], r[near], cfg.substrate_degree)
     height = r - np.polyval(coef, s)
-    # Nothing real lies under the substrate: points well below it are corner artefacts or mismatches.
+    # Nothing real lies under the substrate: points well below it are corner artefacts or mismatches
+    # (expected near every toe, so they are dropped without a flag).
     above_floor = height >= -max(5.0 * noise, 0.03)
     if np.sum(above_floor) >= cfg.min_points and not np.all(above_floor):
         s, r, pts, height = s[above_floor], r[above_floor], pts[above_floor], height[above_floor]
-        flags.append("points_below_substrate_dropped")
 
     # --- apex and the bead run around it
     k_smooth = 5 if len(height) >= 15 else 1
@@ -232,13 +233,28 @@ def analyse_section(
     i_apex = int(np.argmax(smooth))
     h_max = float(smooth[i_apex])
     if h_max < max(6.0 * noise, 0.03):
-        flags.append("no_bead_in_profile")
+        # Flat where the stripe was seen. If the seed's bead zone is mostly without stripe (black glue
+        # swallows the laser), the bead was not seen rather than absent: say which.
+        seen = True
+        if initial_keypoints_mm is not None:
+            k = (np.asarray(initial_keypoints_mm, dtype=np.float64) - origin) @ axis_s
+            z_lo, z_hi = float(min(k[D], k[B])), float(max(k[E], k[C]))
+            if z_hi - z_lo > 0.2:
+                bins = np.arange(z_lo, z_hi + 0.1, 0.1)
+                hist, _ = np.histogram(s, bins=bins)
+                seen = bool(np.mean(hist > 0) >= 0.5)
+        flags.append("no_bead_in_profile" if seen else "bead_zone_unseen")
         flat = _section(pts, s, r, height, origin, normal, axis_s, axis_r, None, noise, plane_rms, flags)
         flat.inlier_fraction = inlier_fraction
         return flat
     lo = max(cfg.band_low_sigmas * noise, cfg.band_low_fraction * h_max)
     hi = max(cfg.band_high_fraction * h_max, lo + 3.0 * noise)
+    seed_s = None
+    if initial_keypoints_mm is not None:
+        seed_s = (np.asarray(initial_keypoints_mm, dtype=np.float64) - origin) @ axis_s
     toes: list[float] = []
+    bead_ends: list[FloatArray | None] = []  # B (C) where the stripe breaks between bead and substrate
+    gap_mm = max(cfg.gap_min_mm, 2.5 * cfg.blur_mm)
     for outward, side_name in ((-1, "left"), (1, "right")):
         idx = np.arange(i_apex, -1, -1) if outward < 0 else np.arange(i_apex, len(s))
         toe = _flank_toe(
@@ -250,6 +266,28 @@ def analyse_section(
             blur_mm=cfg.blur_mm,
             exclusion_blurs=cfg.exclusion_blurs,
         )
+        bead_end = None
+        # A stretch without stripe between the flank and the substrate (laser shadow, a camera that cannot
+        # see the flank): the data cannot place the toe inside it, so the seed (the refined cascade points)
+        # does, and D / B become the two ends as DESIGN.md defines them when the seed says they differ.
+        s_side, h_side = s[idx], height[idx]
+        jumps = np.nonzero(np.abs(np.diff(s_side)) > gap_mm)[0]
+        for g in jumps:  # the first gap going outward that spans the drop from flank to substrate
+            h_in, h_out = float(h_side[g]), float(h_side[g + 1])
+            if h_in >= lo and h_out < max(3.0 * lo, 0.5 * h_in):
+                flags.append(f"{side_name}_stripe_gap")
+                s_in, s_out = float(s_side[g]), float(s_side[g + 1])
+                lo_s, hi_s = min(s_in, s_out), max(s_in, s_out)
+                if seed_s is not None:
+                    d_i, b_i = (D, B) if outward < 0 else (E, C)
+                    toe = float(np.clip(seed_s[d_i], lo_s, hi_s))
+                    b_s = float(np.clip(seed_s[b_i], lo_s, hi_s))
+                    if abs(b_s - toe) > 2.0 * cfg.blur_mm:
+                        b_pt = np.asarray(initial_keypoints_mm, dtype=np.float64)[b_i]
+                        bead_end = b_pt - float((b_pt - origin) @ normal) * normal  # into the laser plane
+                else:
+                    toe = 0.5 * (s_in + s_out)
+                break
         if toe is None:
             flags.append(f"{side_name}_toe_not_found")
             toe = float(s[idx[-1]])
@@ -257,12 +295,22 @@ def analyse_section(
         if side_len < cfg.min_side_mm:
             flags.append(f"{side_name}_substrate_not_visible")
         toes.append(toe)
+        bead_ends.append(bead_end)
     s_toe = np.array(toes)
+    if not s_toe[1] - s_toe[0] > max(2.0 * cfg.blur_mm, 0.05):
+        flags.append("degenerate_section")
+        bad = _section(pts, s, r, height, origin, normal, axis_s, axis_r, None, noise, plane_rms, flags)
+        bad.inlier_fraction = inlier_fraction
+        return bad
     r_toe = np.polyval(coef, s_toe)
     kp = np.zeros((5, 3))
     toe_3d = _to3d(origin, axis_s, axis_r, s_toe, r_toe)
     kp[D] = kp[B] = toe_3d[0]
     kp[E] = kp[C] = toe_3d[1]
+    if bead_ends[0] is not None:
+        kp[B] = bead_ends[0]
+    if bead_ends[1] is not None:
+        kp[C] = bead_ends[1]
     # --- apex: farthest from the chord D-E, to sub-sample with a local parabola in chord coordinates
     chord = np.array([s_toe[1] - s_toe[0], r_toe[1] - r_toe[0]])
     chord /= np.linalg.norm(chord)
@@ -327,3 +375,21 @@ def _section(
         inlier_fraction=1.0,
         flags=flags,
     )
+
+
+def safe_analyse_section(
+    points_mm: FloatArray,
+    *,
+    initial_keypoints_mm: FloatArray | None = None,
+    settings: ToeSettings | None = None,
+) -> Section | None:
+    """:func:`analyse_section` that turns numerical failures on degenerate point sets into "no section".
+
+    A frame of noise or a handful of collinear points can make a fit singular; the pipeline must answer
+    with a result, never a traceback.
+    """
+    with np.errstate(all="ignore"):
+        try:
+            return analyse_section(points_mm, initial_keypoints_mm=initial_keypoints_mm, settings=settings)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            return None

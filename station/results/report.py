@@ -66,9 +66,16 @@ def seam_plot_png(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(METRICS), 1, figsize=(9.5, 8.8), sharex=True)
+    shown = [
+        (metric, label)
+        for metric, label in METRICS
+        if any(r[metric] is not None for r in rows)
+        or any(np.isfinite(_band_edge(bands, r, metric, e)) for r in rows for e in ("min", "max"))
+    ] or list(METRICS[:2])
+    fig, axes = plt.subplots(len(shown), 1, figsize=(9.5, 2.2 * len(shown) + 0.6), sharex=True, squeeze=False)
+    axes = axes[:, 0]
     s = np.array([r["s_mm"] for r in rows], dtype=float)
-    for ax, (metric, label) in zip(axes, METRICS, strict=True):
+    for ax, (metric, label) in zip(axes, shown, strict=True):
         # tolerance band: stepwise along the seam, since segments may use another bead spec
         lo = np.array([_band_edge(bands, r, metric, "min") for r in rows], dtype=float)
         hi = np.array([_band_edge(bands, r, metric, "max") for r in rows], dtype=float)

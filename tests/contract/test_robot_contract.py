@@ -76,9 +76,9 @@ def test_move_joint_reaches_the_joint_target(sim: URControllerSim, robot: URRobo
     q0 = robot.pose().q_rad
     assert q0 is not None
     target = q0 + np.array([0.15, -0.05, 0.05, 0.0, 0.1, -0.2])
-    robot.move_joint(target, speed_rad_s=1.0, accel_rad_s2=2.0)
+    robot.move_joint(target, speed_rad_s=1.5, accel_rad_s2=6.0)
     np.testing.assert_allclose(sim.q_now(), target, atol=1e-6)
-    robot.move_joint(q0, speed_rad_s=1.0, accel_rad_s2=2.0)
+    robot.move_joint(q0, speed_rad_s=1.5, accel_rad_s2=6.0)
 
 
 def test_pose_at_follows_the_true_trajectory_of_a_100_mm_s_move(sim: URControllerSim, robot: URRobot) -> None:
@@ -111,28 +111,28 @@ def test_pose_at_rejects_times_outside_the_history(robot: URRobot) -> None:
 
 def test_stop_during_a_move_ends_short_and_never_resumes(sim: URControllerSim, robot: URRobot) -> None:
     start = robot.pose().tcp2base
-    target = _offset(start, dx=150.0)
+    target = _offset(start, dx=120.0)
     failures: list[BaseException] = []
 
     def move() -> None:
         try:
-            robot.move_linear(target, 100.0, 500.0)
+            robot.move_linear(target, 150.0, 1500.0)
         except BaseException as exc:
             failures.append(exc)
 
     mover = threading.Thread(target=move)
     mover.start()
-    time.sleep(0.5)
+    time.sleep(0.35)
     robot.stop()
     mover.join(10.0)
     assert len(failures) == 1 and isinstance(failures[0], DeviceError)
     assert failures[0].detail["reason"] == "stopped"
     stopped_at = sim.tcp2base_now()[:3, 3]
     travelled = float(np.linalg.norm(stopped_at - start[:3, 3]))
-    assert 10.0 < travelled < 140.0
+    assert 10.0 < travelled < 115.0
     time.sleep(0.3)
     np.testing.assert_allclose(sim.tcp2base_now()[:3, 3], stopped_at, atol=1e-9)  # still standing
-    robot.move_linear(start, 250.0, 1200.0)
+    robot.move_linear(start, 400.0, 3000.0)
 
 
 def test_set_tcp_moves_the_reported_pose_along_tool_z(sim: URControllerSim, robot: URRobot) -> None:

@@ -90,9 +90,11 @@ def test_safety_stop_during_a_move_raises_device_and_latches(
 def test_emergency_stop_needs_release_then_acknowledge(ur_sim: URControllerSim, robot: URRobot) -> None:
     ur_sim.inject("emergency_stop")
     assert _wait_for(lambda: robot.safety_state() == SafetyState.EMERGENCY_STOP)
+    robot.timeout_s = 0.5  # how long acknowledge_stop waits for the arm to power on
     with pytest.raises(StationError):
         robot.acknowledge_stop()  # the button is still pressed: power on is refused
     assert robot.safety_state() == SafetyState.EMERGENCY_STOP
+    robot.timeout_s = 3.0
     ur_sim.inject("clear")  # button released
     robot.acknowledge_stop()  # power on, brake release, restart the script
     assert robot.safety_state() == SafetyState.NORMAL
@@ -141,8 +143,8 @@ def test_never_ready_makes_moves_fail(ur_sim: URControllerSim, robot: URRobot) -
 
 
 def test_freeze_stream_makes_pose_stale_then_recovers(ur_sim: URControllerSim, robot: URRobot) -> None:
-    ur_sim.inject("freeze_stream", duration_s=1.2)  # shorter than the client's 2.5 s read deadline
-    time.sleep(0.8)
+    ur_sim.inject("freeze_stream", duration_s=0.9)  # shorter than the client's 2.5 s read deadline
+    time.sleep(0.65)
     with pytest.raises(CommError, match="stale"):
         robot.pose()
     assert _wait_for(lambda: _pose_ok(robot), 3.0)
@@ -199,7 +201,7 @@ def test_control_drop_crashes_only_the_child_and_reconnect_recovers(
 
 
 def test_control_drop_with_refusal_window_then_reconnect(ur_sim: URControllerSim, robot: URRobot) -> None:
-    ur_sim.inject("drop_connection", target="control", refuse_s=2.0)
+    ur_sim.inject("drop_connection", target="control", refuse_s=1.0)
     target = robot.pose().tcp2base.copy()
     target[2, 3] += 10.0
     with pytest.raises((CommError, DeviceError)):

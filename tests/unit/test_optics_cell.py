@@ -149,3 +149,17 @@ def test_demo_cell_sections_see_the_seeded_defects() -> None:
     assert normal.truth["bead_present"] and not gap.truth["bead_present"]
     assert neck.truth["width_mm"] < 0.6 * normal.truth["width_mm"]
     assert np.allclose(compose(aim_tcp2base(part, 30.0, rig), rig.cam2tcp), aim_cam2base(part, 30.0, rig))
+
+
+def test_renderer_for_is_deterministic_per_trigger_and_follows_laser_power() -> None:
+    from simulators.optics import aim_cam2base, renderer_for
+    from simulators.world import demo_cell_world
+
+    world = demo_cell_world()
+    render = renderer_for(world, seed=3)
+    cam2base = aim_cam2base(world.parts[0], 30.0)
+    a, b, c = render(cam2base, 7), render(cam2base, 7), render(cam2base, 8)
+    assert np.array_equal(a.left, b.left) and not np.array_equal(a.left, c.left)
+    dim = render(cam2base, 7, laser_power=0.3)
+    assert dim.truth == a.truth
+    assert np.percentile(dim.left, 99.9) < np.percentile(a.left, 99.9)

@@ -226,3 +226,23 @@ def test_mutated_recipes_never_crash_the_parser(mutations) -> None:  # type: ign
 def test_the_committed_json_schema_is_current() -> None:
     committed = json.loads((REPO / "recipes" / "recipe.schema.json").read_text())
     assert committed == json.loads(json.dumps(json_schema())), "regenerate: station recipe schema --out ..."
+
+
+def test_validate_cli_refuses_an_invalid_recipe_with_file_line_and_field(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from station.cli import main
+
+    (tmp_path / "cell.yaml").write_text(CONFIG)
+    from station.calibration.files import HandEyeCalibration, StereoCalibration, save_hand_eye, save_stereo
+    from tests.conftest import converging_rig
+
+    save_stereo(tmp_path / "stereo.yaml", StereoCalibration(converging_rig(), 0.2))
+    save_hand_eye(tmp_path / "hand_eye.yaml", HandEyeCalibration(CAM2TCP, "test"))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(RECIPE.replace("speed_mm_s: 200", "speed_mm_s: 900"))
+    assert main(["validate", str(bad), "--config", str(tmp_path / "cell.yaml")]) == 2
+    assert f"{bad}:5: motion.speed_mm_s" in capsys.readouterr().err
+    good = tmp_path / "good.yaml"
+    good.write_text(RECIPE)
+    assert main(["validate", str(good), "--config", str(tmp_path / "cell.yaml"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["ok"] and len(doc["sections"]) == 21 and doc["estimate"]["total_s"] > 0

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from station.measure.bead import bead_centre_mm, bead_height_mm, bead_width_mm, cross_section_area_mm2
 from station.measure.pipeline import SectionResult, StereoCalibration, as_mono_u8, check_size
 from station.measure.stripe import SATURATION_LEVEL, StripeCurve, empty_curve, triangulate_stripes
-from station.measure.toes import ToeSettings, analyse_section
+from station.measure.toes import ToeSettings, safe_analyse_section
 
 
 def column_centroids(
@@ -81,10 +81,10 @@ def measure_full_stripe(
     cloud = triangulate_stripes(calibration.rig, curve_l, curve_r)
     t2 = time.perf_counter()
     timing["match"] = 1e3 * (t2 - t1)
-    section = analyse_section(cloud.points_mm, settings=settings) if len(cloud.points_mm) >= 12 else None
+    section = safe_analyse_section(cloud.points_mm, settings=settings) if len(cloud.points_mm) >= 12 else None
     timing["section"] = 1e3 * (time.perf_counter() - t2)
     if section is None or not np.all(np.isfinite(section.keypoints_mm)):
-        result.flags = ["no_bead_in_profile"] if section is not None else ["no_stripe"]
+        result.flags = (section.flags or ["no_bead_in_profile"]) if section is not None else ["no_stripe"]
         timing["total"] = 1e3 * (time.perf_counter() - t0)
         return result
     kp = section.keypoints_mm
