@@ -28,6 +28,7 @@ DEFECT_KINDS = ("gap", "neck", "blob", "offset")
 
 # Below this thickness (mm) a bead is treated as absent: the stripe cannot show less than a micron.
 PRESENT_HEIGHT_MM = 0.02
+TWO_PI = 2.0 * math.pi
 
 
 # ---------------------------------------------------------------------------------------------- substrate
@@ -177,34 +178,43 @@ class Seam:
         if len(self.segments) == 1:
             _, s, d = _segment_closest(self.segments[0], 0.0, x, y)
             return s, d
-        # Skip, per point, the segments that cannot be the closest (bounding circles of radius L/2).
-        centre_dist = [np.hypot(x - cx, y - cy) for _, cx, cy, _ in self._bounds]
-        best_upper = np.min(
-            [cd + r for cd, (_, _, _, r) in zip(centre_dist, self._bounds, strict=True)], axis=0
-        )
+        # Skip, per point, the segments that cannot be the closest. Each segment lies within L/2 of its
+        # midpoint (a point ON the segment), so cd - L/2 bounds its distance from below and cd from above.
+        # Segments are visited nearest first, so the exact distances found prune the later ones; exact ties
+        # go to the earlier segment, as a plain loop over all segments would decide.
+        bounds = self._bounds
+        centre_dist = [_hypot(x - cx, y - cy) for _, cx, cy, _ in bounds]
+        best_upper = np.minimum.reduce(centre_dist)
+        mid = x.size // 2
+        order = np.argsort([float(cd.flat[mid]) if cd.size else 0.0 for cd in centre_dist])
         best_dist = np.full(x.shape, np.inf)
         best_s = np.zeros(x.shape)
         best_d = np.zeros(x.shape)
-        for seg, cd, (start, _, _, r) in zip(self.segments, centre_dist, self._bounds, strict=True):
-            need = cd - r <= best_upper
-            if not np.any(need):
-                continue
-            if np.all(need):
-                dist, s, lateral = _segment_closest(seg, start, x, y)
-                better = dist < best_dist
-                best_dist = np.where(better, dist, best_dist)
-                best_s = np.where(better, s, best_s)
-                best_d = np.where(better, lateral, best_d)
-                continue
+        best_k = np.full(x.shape, len(bounds), dtype=np.int64)
+        flat_dist, flat_s, flat_d, flat_k = (a.reshape(-1) for a in (best_dist, best_s, best_d, best_k))
+        xf, yf = x.reshape(-1), y.reshape(-1)
+        for k in order:
+            seg = self.segments[k]
+            start, _, _, r = bounds[k]
+            need = (centre_dist[k] - r).reshape(-1) <= np.minimum(best_upper.reshape(-1), flat_dist)
             idx = np.flatnonzero(need)
-            dist, s, lateral = _segment_closest(seg, start, x.ravel()[idx], y.ravel()[idx])
-            flat_best = best_dist.reshape(-1)
-            better = dist < flat_best[idx]
+            if len(idx) == 0:
+                continue
+            dist, s_k, lateral = _segment_closest(seg, start, xf[idx], yf[idx])
+            cur = flat_dist[idx]
+            better = (dist < cur) | ((dist == cur) & (k < flat_k[idx]))
             sel = idx[better]
-            best_dist.reshape(-1)[sel] = dist[better]
-            best_s.reshape(-1)[sel] = s[better]
-            best_d.reshape(-1)[sel] = lateral[better]
+            flat_dist[sel] = dist[better]
+            flat_s[sel] = s_k[better]
+            flat_d[sel] = lateral[better]
+            flat_k[sel] = k
         return best_s, best_d
+
+
+def _hypot(a: FloatArray, b: FloatArray) -> FloatArray:
+    """sqrt(a^2 + b^2): about 3x faster than np.hypot, which guards against overflow mm never reach."""
+    out: FloatArray = np.sqrt(a * a + b * b)
+    return out
 
 
 def _segment_closest(
@@ -220,32 +230,39 @@ def _segment_closest(
         along = px * tx + py * ty
         proj = np.clip(along, 0.0, length)
         cross = tx * py - ty * px
-        inside = along == proj
-        dist = np.where(inside, np.abs(cross), np.hypot(px - proj * tx, py - proj * ty))
-        lateral = np.where(cross >= 0, dist, -dist)
+        # Pythagoras: |cross| inside the segment (along == proj), the distance to the nearer end beyond it
+        beyond = along - proj
+        dist = np.sqrt(cross * cross + beyond * beyond)
+        lateral = np.copysign(dist, cross + 0.0)  # + 0.0 makes -0.0 positive: cross >= 0 counts as left
         return dist, start + proj, lateral
     cxy = seg.center_xy
     r = seg.radius_mm
     px, py = x - cxy[0], y - cxy[1]
-    rho = np.hypot(px, py)
-    phi = np.arctan2(py, px)
+    rho = _hypot(px, py)
     sign = 1.0 if seg.sweep_rad >= 0 else -1.0
     sweep = abs(seg.sweep_rad)
-    rel = np.mod(sign * (phi - seg.start_angle_rad), 2 * np.pi)
-    over = rel > sweep
-    if np.any(over):
-        # Beyond the end: clamp to whichever end is angularly closer.
-        to_end = rel - sweep
-        to_start = 2 * np.pi - rel
-        rel_c = np.where(over, np.where(to_end < to_start, sweep, 0.0), rel)
+    # angle from the arc's start in its running direction, in [0, 2 pi) (floor-mod: cheaper than np.mod)
+    rel = np.arctan2(py, px)
+    rel -= seg.start_angle_rad
+    if sign < 0:
+        np.negative(rel, out=rel)
+    rel -= TWO_PI * np.floor(rel * (1.0 / TWO_PI))
+    # On the arc's span: distance |rho - r|, + to the left of the running direction: sign * (r - rho).
+    lateral = r - rho
+    if sign < 0:
+        np.negative(lateral, out=lateral)
+    dist = np.abs(lateral)
+    over = np.flatnonzero(rel > sweep)
+    if len(over):
+        # Beyond the end: clamp to whichever end is angularly closer (only these points need it).
+        ro = rel[over]
+        rel_c = np.where(ro - sweep < TWO_PI - ro, sweep, 0.0)
         phi_c = seg.start_angle_rad + sign * rel_c
-        dist = np.where(over, np.hypot(px - r * np.cos(phi_c), py - r * np.sin(phi_c)), np.abs(rho - r))
-    else:
-        rel_c = rel
-        dist = np.abs(rho - r)
-    towards_centre = rho < r
-    lateral = np.where(towards_centre == (sign > 0), dist, -dist)
-    return dist, start + r * rel_c, lateral
+        d_end = _hypot(px[over] - r * np.cos(phi_c), py[over] - r * np.sin(phi_c))
+        dist[over] = d_end
+        lateral[over] = np.where((rho[over] < r) == (sign > 0), d_end, -d_end)
+        rel[over] = rel_c
+    return dist, start + r * rel, lateral
 
 
 # --------------------------------------------------------------------------------------------------- bead
@@ -339,7 +356,11 @@ class Bead:
     def _variation(self, s: FloatArray, terms: tuple[tuple[float, float, float], ...]) -> FloatArray:
         out = np.ones_like(s)
         for amp, wavelength, phase in terms:
-            out = out + amp * np.sin(2 * np.pi * s / wavelength + phase)
+            arg = s * (2 * np.pi / wavelength)
+            arg += phase
+            np.sin(arg, out=arg)
+            arg *= amp
+            out += arg
         return out
 
     def profile_at(self, s: ArrayLike, seam_length_mm: float) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -395,6 +416,38 @@ class Bead:
         w, h, off = self.profile_at(s, seam_length_mm)
         out: FloatArray = np.where((h > PRESENT_HEIGHT_MM) & (w > 0.05), w / 2.0 - np.abs(d - off), -np.inf)
         return out
+
+    def profile_interpolated(
+        self, s: FloatArray, seam_length_mm: float, step_mm: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``profile_at`` sampled every ``step_mm`` over the range of ``s`` and interpolated linearly.
+
+        For images where 1e-4 mm does not show (the scene under ambient light); the ground truth and the
+        laser stripe always use the exact ``profile_at``.
+        """
+        sa = np.asarray(s, dtype=np.float64)
+        if sa.size < 64:
+            return self.profile_at(sa, seam_length_mm)
+        lo, hi = float(sa.min()), float(sa.max())
+        nodes = np.linspace(lo, hi, max(int(math.ceil((hi - lo) / step_mm)) + 1, 2))
+        w, h, off = self.profile_at(nodes, seam_length_mm)
+        return np.interp(sa, nodes, w), np.interp(sa, nodes, h), np.interp(sa, nodes, off)
+
+    def thickness_and_edge(
+        self, s: FloatArray, d: FloatArray, seam_length_mm: float, profile_step_mm: float | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """``thickness`` and ``edge_distance_mm`` together, from one evaluation of the profile (interpolated
+        every ``profile_step_mm`` when given: see ``profile_interpolated``)."""
+        if profile_step_mm is None:
+            w, h, off = self.profile_at(s, seam_length_mm)
+        else:
+            w, h, off = self.profile_interpolated(s, seam_length_mm, profile_step_mm)
+        present = (h > PRESENT_HEIGHT_MM) & (w > 0.05)
+        half = np.maximum(w / 2.0, 1e-9)
+        f = profile_shape(self.family, (d - off) / half, self.family_param, h / half)
+        thick: FloatArray = np.where(present, h * f, 0.0)
+        edge: FloatArray = np.where(present, w / 2.0 - np.abs(d - off), -np.inf)
+        return thick, edge
 
     def thickness(self, s: FloatArray, d: FloatArray, seam_length_mm: float) -> FloatArray:
         """Bead thickness (mm, along part z) at arclength s and lateral distance d."""
@@ -452,6 +505,21 @@ class Part:
             out = np.maximum(out, blob.thickness(x, y))
         return out
 
+    def glue_thickness_and_edge(
+        self, x: FloatArray, y: FloatArray, profile_step_mm: float | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """``bead_thickness`` and ``glue_edge_mm`` at the same points, sharing one closest-point search
+        (``profile_step_mm``: see ``Bead.profile_interpolated``)."""
+        thick = np.zeros(np.shape(x))
+        edge = np.full(np.shape(x), -np.inf)
+        if self.bead is not None:
+            s, d = self.seam.closest(x, y)
+            thick, edge = self.bead.thickness_and_edge(s, d, self.seam.length_mm, profile_step_mm)
+        for blob in self.blobs:
+            thick = np.maximum(thick, blob.thickness(x, y))
+            edge = np.maximum(edge, blob.radius_mm - _hypot(x - blob.centre_xy[0], y - blob.centre_xy[1]))
+        return thick, edge
+
     def glue_edge_mm(self, x: FloatArray, y: FloatArray) -> FloatArray:
         """Signed in-plane distance (mm) to the edge of the glue: > 0 inside the bead or a blob."""
         out = np.full(np.shape(x), -np.inf)
@@ -459,7 +527,7 @@ class Part:
             s, d = self.seam.closest(x, y)
             out = self.bead.edge_distance_mm(s, d, self.seam.length_mm)
         for blob in self.blobs:
-            out = np.maximum(out, blob.radius_mm - np.hypot(x - blob.centre_xy[0], y - blob.centre_xy[1]))
+            out = np.maximum(out, blob.radius_mm - _hypot(x - blob.centre_xy[0], y - blob.centre_xy[1]))
         return out
 
     def material_margin_mm(self, x: FloatArray, y: FloatArray) -> FloatArray:
@@ -469,7 +537,7 @@ class Part:
             _, d = self.seam.closest(x, y)
             out = np.abs(d) - self.bead.max_reach_mm()
         for blob in self.blobs:
-            dist = np.hypot(x - blob.centre_xy[0], y - blob.centre_xy[1]) - blob.radius_mm
+            dist = _hypot(x - blob.centre_xy[0], y - blob.centre_xy[1]) - blob.radius_mm
             out = np.minimum(out, dist)
         return out
 

@@ -217,8 +217,10 @@ def _solutions_raw(model: URModel, t: FloatArray, q6_free: float, tol: float) ->
         for q5 in (acos5, -acos5):
             s5 = math.sin(q5)
             # q6 from the base x and y axes seen in the flange frame (rows of r)
-            if abs(s5) < 1e-10:
-                q6 = q6_free  # wrist singularity: q4 + q6 is fixed, choose q6
+            if abs(s5) < 1e-6:
+                # wrist singularity (wrist 3 axis parallel to the shoulder axes): q6 is free, take q_near's.
+                # acos(1 - eps) is already 2e-8, and the atan2 below would only see rounding noise.
+                q6 = q6_free
             else:
                 q6 = math.atan2((-r[0][1] * s1 + r[1][1] * c1_) / s5, (r[0][0] * s1 - r[1][0] * c1_) / s5)
             # planar 3-link problem for q2, q3, q4 in frame 1 (closed form of T14 = T01^-1 T T56^-1 T45^-1)
@@ -269,8 +271,8 @@ def inverse(
     flange2base: ArrayLike,
     q_near_rad: ArrayLike | None = None,
     *,
-    tol_mm: float = 1e-5,
-    tol_rad: float = 1e-8,
+    tol_mm: float = 1e-3,
+    tol_rad: float = 1e-6,
 ) -> FloatArray:
     """All analytic solutions ``(N, 6)`` (rad) for a flange pose; N = 0 when out of reach.
 
@@ -278,7 +280,8 @@ def inverse(
     ``q_near_rad`` (within the joint limits) and the rows are sorted by distance to it, nearest first, so
     ``inverse(...)[0]`` is what a controller's ``get_inverse_kin(x, qnear)`` would choose. Each solution is
     checked against ``forward`` (``tol_mm`` in position, ``tol_rad`` per rotation-matrix element) so that
-    near-singular branches that drifted are dropped rather than returned wrong.
+    branches that drifted are dropped rather than returned wrong. Near a singularity (elbow stretched or
+    folded) a closed-form solution is only good to about sqrt(machine epsilon) x reach, ~1e-5 mm.
     """
     t = np.asarray(flange2base, dtype=np.float64).reshape(4, 4)
     q_near = None if q_near_rad is None else np.asarray(q_near_rad, dtype=np.float64).reshape(6)
@@ -308,7 +311,7 @@ def inverse(
 
 
 def inverse_nearest(
-    model: URModel, flange2base: ArrayLike, q_near_rad: ArrayLike, *, tol_mm: float = 1e-5
+    model: URModel, flange2base: ArrayLike, q_near_rad: ArrayLike, *, tol_mm: float = 1e-3
 ) -> FloatArray | None:
     """The one solution nearest ``q_near_rad`` (as ``inverse(...)[0]``), or None; cheap enough per cycle."""
     t = np.asarray(flange2base, dtype=np.float64).reshape(4, 4)
@@ -331,7 +334,7 @@ def inverse_nearest(
     tt = t.tolist()
     if max(abs(check[i][3] - tt[i][3]) for i in range(3)) > tol_mm:
         return None
-    if max(abs(check[i][j] - tt[i][j]) for i in range(3) for j in range(3)) > 1e-8:
+    if max(abs(check[i][j] - tt[i][j]) for i in range(3) for j in range(3)) > 1e-6:
         return None
     return np.array(best)
 

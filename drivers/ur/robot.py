@@ -154,6 +154,9 @@ class URRobot:
             bufsize=1,
             env=env,
             cwd=str(_PROJECT_ROOT),
+            # own session: a Ctrl-C at the terminal reaches the station (which then stops the arm through
+            # this child), not the child itself; the child ends when its stdin closes
+            start_new_session=True,
         )
         self._proc = proc
         assert proc.stdout is not None and proc.stderr is not None
@@ -232,11 +235,11 @@ class URRobot:
         for row in rows:
             t_host, t_ctrl = float(row[0]), float(row[1])
             tcp2base = pose_m_to_tcp2base(row[2:8])
-            self.history.add(t_host, t_ctrl, tcp2base, np.asarray(row[8:14], dtype=np.float64))
-            self._latest_raw = row
             state = safety_state(int(row[14]), int(row[15]))
-            if is_latching(state):
+            if is_latching(state):  # latch before the history wakes anyone waiting for this state
                 self._latch(state)
+            self._latest_raw = row
+            self.history.add(t_host, t_ctrl, tcp2base, np.asarray(row[8:14], dtype=np.float64))
 
     def _latch(self, state: SafetyState) -> None:
         if self._latched is None or state == SafetyState.EMERGENCY_STOP:
@@ -437,7 +440,15 @@ class URRobot:
         args["timeout_s"] = move_timeout_s
         self._stop_requested = False
         # the client itself may wait up to 4 s for the script's ready flag before the move starts
-        result = self._call("move", args, timeout_s=move_timeout_s + self.timeout_s + _CLIENT_READY_WAIT_S)
+        try:
+            result = self._call(
+                "move", args, timeout_s=move_timeout_s + self.timeout_s + _CLIENT_READY_WAIT_S
+            )
+        except DeviceError:
+            # the control and receive streams are separate: let the state that ended the move arrive, so
+            # safety_state() tells why as soon as the error is raised
+            self.history.wait_covering(time.monotonic(), timeout_s=0.1)
+            raise
         # let the streamed history catch up with the end of the move, so pose() right after is current
         self.history.wait_covering(time.monotonic() - 0.002, timeout_s=0.1)
         return result

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import threading
 import time
@@ -139,6 +140,17 @@ class Worker:
             return "fault"
         return None
 
+    def _reason_after_program_end(self) -> str:
+        """Why the script stopped: the receive stream may show the safety stop a cycle or two after the
+        control stream showed the program end (separate connections), so look for up to 50 ms."""
+        deadline = time.monotonic() + 0.05
+        while time.monotonic() < deadline:
+            reason = self._stop_reason()
+            if reason is not None:
+                return reason
+            time.sleep(0.002)
+        return "not_running"
+
     def _require_ready(self) -> None:
         if self.c is None or self.r is None:
             raise WorkerError("comm", "not connected")
@@ -225,7 +237,7 @@ class Worker:
             if stop is not None:
                 raise WorkerError("device", f"move interrupted by {stop}", reason=stop)
             if not self.c.isProgramRunning():
-                stop = self._stop_reason() or "not_running"
+                stop = self._reason_after_program_end()
                 raise WorkerError("device", f"move interrupted: control script stopped ({stop})", reason=stop)
             if not self.r.isConnected() or not self.c.isConnected():
                 raise WorkerError("comm", "connection lost during the move")
@@ -237,7 +249,23 @@ class Worker:
         stop = self._stop_reason()
         if stop is not None:
             raise WorkerError("device", f"move interrupted by {stop}", reason=stop)
-        return {"pose": list(self.r.getActualTCPPose()), "q": list(self.r.getActualQ())}
+        return self._final_state(kind, target)
+
+    def _final_state(self, kind: str, target: list[float]) -> dict[str, Any]:
+        """The state after a move. The receive stream is a separate connection and can lag the control
+        stream that reported the end, so give it up to 0.25 s to show the target (a stopped move simply
+        never does, and is reported short by the parent)."""
+        deadline = time.monotonic() + 0.25
+        while True:
+            pose, q = list(self.r.getActualTCPPose()), list(self.r.getActualQ())
+            if kind == "linear":
+                err = max(abs(a - b) for a, b in zip(pose[:3], target[:3], strict=True))
+                reached = err < 1e-5
+            else:
+                reached = max(abs(a - b) for a, b in zip(q, target, strict=True)) < 1e-5
+            if reached or time.monotonic() > deadline:
+                return {"pose": pose, "q": q}
+            time.sleep(0.002)
 
     def op_stop(self, args: dict[str, Any]) -> dict[str, Any]:
         decel_linear = float(args.get("decel_m_s2", 1.0))
@@ -374,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-io", action="store_true")
     parser.add_argument("--poll-s", type=float, default=0.0007)
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; the child ends when stdin closes
     worker = Worker(args.host, args.frequency, not args.no_io, args.poll_s)
     try:
         info = worker.connect()

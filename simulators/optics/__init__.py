@@ -3,7 +3,8 @@
 Public API (contract 2 of the team brief; keep these names working):
 
 - ``render_random_section(seed, *, glue=None, bead_present=None, config=None) -> RenderedPair``
-- ``write_dataset(out_dir, count, seed, *, glue=None, config=None) -> Path``
+- ``write_dataset(out_dir, count, seed, *, glue=None, config=None) -> Path`` (NNNN_L.png, NNNN_R.png,
+  NNNN.json, stereo.yaml) and ``read_dataset(dir) -> Iterator[(left, right, truth)]``
 - ``render_pair_at(world, cam2base, rig=None, rng=None, *, effects=None, laser_on=True,
   ambient_fullwell=None) -> RenderedPair`` for the simulated cell (and calibration boards)
 - ``renderer_for(world, rig, effects=None, seed=0)`` -> ``render(cam2base, trigger_id, *, laser_on,
@@ -20,6 +21,7 @@ from simulators.optics.dataset import (
     head_pose_at,
     pair_seed,
     random_section_scene,
+    read_dataset,
     render_random_section,
     write_dataset,
 )
@@ -45,6 +47,7 @@ __all__ = [
     "load_rig_spec",
     "pair_seed",
     "random_section_scene",
+    "read_dataset",
     "render_pair_at",
     "render_random_section",
     "renderer_for",

@@ -1,6 +1,7 @@
 """Command line of the optics simulator (``python -m simulators.optics <verb>``).
 
-Verbs: ``render`` writes a dataset (NNNNNN_left.png, NNNNNN_right.png, NNNNNN.json, stereo.yaml);
+Verbs: ``render`` writes a dataset (NNNN_L.png, NNNN_R.png, NNNN.json, stereo.yaml), the same files as
+``station sim render``;
 ``write-config`` writes the simulated cell's rig.yaml and its TRUE stereo.yaml and hand_eye.yaml;
 ``examples`` writes one cropped example pair per glue kind; ``bench`` prints milliseconds per rendered pair.
 """
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from station.errors import StationError
+from station.errors import InputError, StationError
 
 GLUE_CHOICES = ("white", "blue", "black", "mixed")
 
@@ -30,22 +31,57 @@ def _config(path: str | None) -> object:
     return SectionConfig(rig=load_rig_spec(path))
 
 
-def _render(args: argparse.Namespace) -> int:
+def render_dataset(
+    out: str | Path,
+    count: int,
+    seed: int,
+    *,
+    glue: str = "mixed",
+    config: str | None = None,
+    start: int = 0,
+    workers: int = 1,
+) -> dict[str, object]:
+    """Write a dataset (``write_dataset``) from command-line values; returns the summary document.
+
+    Shared by ``python -m simulators.optics render`` and ``station sim render`` so both write the same files.
+    """
     from simulators.optics.dataset import write_dataset
 
-    glue = None if args.glue == "mixed" else args.glue
+    if glue not in GLUE_CHOICES:
+        raise InputError(f"--glue must be one of {GLUE_CHOICES}, got {glue!r}")
     t0 = time.perf_counter()
-    out = write_dataset(
+    path = write_dataset(
+        out,
+        count,
+        seed,
+        glue=None if glue == "mixed" else glue,
+        config=_config(config),  # type: ignore[arg-type]
+        start=start,
+        workers=workers,
+    )
+    dt = time.perf_counter() - t0
+    return {
+        "out": str(path),
+        "count": count,
+        "seed": seed,
+        "glue": glue,
+        "start": start,
+        "seconds": round(dt, 3),
+        "ms_per_pair": round(1000 * dt / max(count, 1), 1),
+    }
+
+
+def _render(args: argparse.Namespace) -> int:
+    doc = render_dataset(
         args.out,
         args.count,
         args.seed,
-        glue=glue,
-        config=_config(args.config),  # type: ignore[arg-type]
+        glue=args.glue,
+        config=args.config,
         start=args.start,
         workers=args.workers,
     )
-    dt = time.perf_counter() - t0
-    print(json.dumps({"out": str(out), "count": args.count, "seed": args.seed, "seconds": round(dt, 3)}))
+    print(json.dumps(doc))
     return 0
 
 
@@ -137,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--rig", default=None, help="rig YAML to start from (default: the built-in rig)")
     w.set_defaults(handler=_write_config)
     e = sub.add_parser("examples", help="write one small cropped example pair per glue kind (for the docs)")
-    e.add_argument("--out", default="simulators/optics/examples")
+    e.add_argument("--out", default="docs/optics-simulator")
     e.set_defaults(handler=_examples)
     b = sub.add_parser("bench", help="time the renderer (ms per pair, one process)")
     b.add_argument("--count", type=int, default=10)
@@ -159,4 +195,4 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-__all__ = ["Path", "build_parser", "main"]
+__all__ = ["GLUE_CHOICES", "Path", "build_parser", "main", "render_dataset"]

@@ -12,10 +12,12 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from simulators.optics.effects import Effects
 from simulators.optics.render import RenderedPair, render_pair_at
@@ -166,11 +168,57 @@ def pair_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
-def write_pair(out_dir: Path, index: int, pair: RenderedPair) -> None:
-    stem = f"{index:06d}"
-    cv2.imwrite(str(out_dir / f"{stem}_left.png"), pair.left)
-    cv2.imwrite(str(out_dir / f"{stem}_right.png"), pair.right)
-    (out_dir / f"{stem}.json").write_text(json.dumps(pair.truth, indent=1) + "\n", encoding="utf-8")
+STEM_DIGITS = 4
+
+
+def stem_width(last_index: int) -> int:
+    """Digits of the item names: 4, or more when the last index needs them (so names sort in order)."""
+    return max(STEM_DIGITS, len(str(max(int(last_index), 0))))
+
+
+def pair_names(index: int, width: int = STEM_DIGITS) -> tuple[str, str, str]:
+    """File names of item ``index``: ``NNNN_L.png``, ``NNNN_R.png``, ``NNNN.json``."""
+    stem = f"{index:0{width}d}"
+    return f"{stem}_L.png", f"{stem}_R.png", f"{stem}.json"
+
+
+def write_pair(out_dir: Path, index: int, pair: RenderedPair, width: int = STEM_DIGITS) -> None:
+    left, right, doc = pair_names(index, width)
+    for name, image in ((left, pair.left), (right, pair.right)):
+        if not cv2.imwrite(str(out_dir / name), image):
+            raise InputError(f"cannot write image {out_dir / name}")
+    (out_dir / doc).write_text(json.dumps(pair.truth, indent=1) + "\n", encoding="utf-8")
+
+
+def read_dataset(
+    out_dir: str | Path,
+) -> Iterator[tuple[NDArray[np.uint8], NDArray[np.uint8], dict[str, Any]]]:
+    """(left, right, truth) of every pair of a dataset folder, in index order.
+
+    Reads the ``NNNN_L.png`` / ``NNNN_R.png`` / ``NNNN.json`` layout that ``write_dataset`` writes (any
+    number of digits); older folders with ``NNNNNN_left.png`` / ``NNNNNN_right.png`` are read too.
+    """
+    folder = Path(out_dir)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a dataset folder")
+    docs = sorted((p for p in folder.glob("*.json") if p.stem.isdigit()), key=lambda p: int(p.stem))
+    if not docs:
+        raise InputError(f"{folder}: no NNNN.json ground-truth files")
+    for doc_path in docs:
+        try:
+            truth = json.loads(doc_path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{doc_path}: not valid JSON ({exc.msg})") from exc
+        images = []
+        for short, long in (("L", "left"), ("R", "right")):
+            path = doc_path.with_name(f"{doc_path.stem}_{short}.png")
+            if not path.exists():
+                path = doc_path.with_name(f"{doc_path.stem}_{long}.png")
+            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise InputError(f"cannot read image {path}")
+            images.append(np.asarray(img, dtype=np.uint8))
+        yield images[0], images[1], truth
 
 
 def write_dataset(
@@ -183,11 +231,12 @@ def write_dataset(
     start: int = 0,
     workers: int = 1,
 ) -> Path:
-    """Write ``count`` pairs (NNNNNN_left.png, NNNNNN_right.png, NNNNNN.json) and the true stereo.yaml.
+    """Write ``count`` pairs (NNNN_L.png, NNNN_R.png, NNNN.json) and the true stereo.yaml.
 
-    ``glue=None`` mixes the glue kinds; the same (count, seed) writes the same files. Item i always uses
-    ``pair_seed(seed, i)``, so ``start`` lets several processes write disjoint parts of one dataset, and
-    ``workers`` > 1 renders in that many processes (same files as one process).
+    Names have 4 digits, more when the last index (start + count - 1) needs them. ``glue=None`` mixes the
+    glue kinds; the same (count, seed) writes the same files. Item i always uses ``pair_seed(seed, i)``, so
+    ``start`` lets several processes write disjoint parts of one dataset, and ``workers`` > 1 renders in that
+    many processes (same files as one process).
     """
     if count < 0 or start < 0:
         raise InputError(f"count and start must be >= 0, got count={count}, start={start}")
@@ -196,16 +245,17 @@ def write_dataset(
     rig = _rig_for(config)
     save_stereo(out / "stereo.yaml", rig.stereo)
     indices = list(range(start, start + count))
+    width = stem_width(start + count - 1)
     if workers <= 1 or count < 2:
         for i in indices:
-            write_pair(out, i, render_random_section(pair_seed(seed, i), glue=glue, config=config))
+            write_pair(out, i, render_random_section(pair_seed(seed, i), glue=glue, config=config), width)
         return out
     from concurrent.futures import ProcessPoolExecutor
 
     chunks = [indices[k::workers] for k in range(workers)]
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futures = [
-            pool.submit(_write_items, str(out), chunk, seed, glue, config) for chunk in chunks if chunk
+            pool.submit(_write_items, str(out), chunk, seed, glue, config, width) for chunk in chunks if chunk
         ]
         for f in futures:
             f.result()
@@ -213,8 +263,13 @@ def write_dataset(
 
 
 def _write_items(
-    out_dir: str, indices: list[int], seed: int, glue: str | None, config: SectionConfig | None
+    out_dir: str,
+    indices: list[int],
+    seed: int,
+    glue: str | None,
+    config: SectionConfig | None,
+    width: int,
 ) -> None:
     out = Path(out_dir)
     for i in indices:
-        write_pair(out, i, render_random_section(pair_seed(seed, i), glue=glue, config=config))
+        write_pair(out, i, render_random_section(pair_seed(seed, i), glue=glue, config=config), width)

@@ -1,7 +1,7 @@
 """Image-formation settings: every effect that hurts real stripe systems, with its parameter and default.
 
 All effects are on by default (a renderer kinder than reality makes accuracy figures worthless). Each field
-says what it models; docs/optics.md gives one line per effect on why real systems see it.
+says what it models; docs/optics-simulator.md gives one line per effect on why real systems see it.
 """
 
 from __future__ import annotations

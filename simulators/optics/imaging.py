@@ -7,6 +7,7 @@ per-camera constants (pixel rays, vignetting, fixed-pattern noise) are cached.
 from __future__ import annotations
 
 import functools
+import math
 
 import cv2
 import numpy as np
@@ -41,7 +42,7 @@ def fast_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> F32:
     """Standard normal noise from 16-bit uniforms through the inverse CDF (about 2x faster than
     ``standard_normal``; quantised to 65536 levels, tails cut at 4.3 sigma: plenty for sensor noise)."""
     idx = rng.integers(0, 65536, size=shape, dtype=np.uint16)
-    out: F32 = _normal_lut()[idx]
+    out: F32 = np.take(_normal_lut(), idx)  # take() gathers about 1.5x faster than fancy indexing
     return out
 
 
@@ -119,6 +120,30 @@ def fixed_pattern(spec: CameraSpec) -> tuple[F32, F32]:
     return gain.astype(np.float32), offset.astype(np.float32)
 
 
+@functools.lru_cache(maxsize=8)
+def _pixel_gain_cached(
+    key: tuple[bytes, bytes, tuple[int, int]], spec: CameraSpec, vignette: bool, prnu: bool
+) -> F32 | None:
+    if not vignette and not prnu:
+        return None
+    k = np.frombuffer(key[0]).reshape(3, 3)
+    gain = np.ones(key[2][::-1], np.float32)
+    if vignette:
+        gain *= _vignetting_cached(key)
+    if prnu:
+        gain *= fixed_pattern(spec)[0]
+    del k
+    return gain
+
+
+def pixel_gain(cam: PinholeCamera, spec: CameraSpec, effects: Effects) -> F32 | None:
+    """Every per-pixel gain of one camera in one cached map: cos^4 vignetting x PRNU (None if both off).
+
+    Multiplying once by the product saves a full-image pass per image over applying them one by one.
+    """
+    return _pixel_gain_cached(_cam_key(cam), spec, effects.vignetting, effects.fixed_pattern)
+
+
 # --------------------------------------------------------------------------------------------- textures
 
 
@@ -127,18 +152,22 @@ def substrate_texture(seed: int, contrast: float, brushed: bool) -> F32:
     """Tileable reflectance modulation (mean 1) of a substrate, TEXTURE_MM_PER_TEXEL per texel."""
     rng = np.random.default_rng(seed)
     n = TEXTURE_TEXELS
-    fine = rng.standard_normal((n, n), dtype=np.float32)
+    fine = fast_normal(rng, (n, n))
     pad = 48
     wrapped = as_f32(np.pad(fine, pad, mode="wrap"))
     if brushed:
-        wrapped = as_f32(cv2.GaussianBlur(wrapped, (0, 0), sigmaX=14.0, sigmaY=0.7))
+        # Streaks along x: three box filters of 29 texels make a Gaussian of sigma 14.5 (a direct
+        # 85-tap Gaussian costs 6x more), then a light blur across them.
+        for _ in range(3):
+            wrapped = as_f32(cv2.blur(wrapped, (29, 1), borderType=cv2.BORDER_REFLECT))
+        wrapped = as_f32(cv2.GaussianBlur(wrapped, (1, 5), sigmaX=0.01, sigmaY=0.7))
     else:
         wrapped = as_f32(cv2.GaussianBlur(wrapped, (0, 0), 1.2))
     fine = np.ascontiguousarray(wrapped[pad:-pad, pad:-pad])
-    coarse = rng.standard_normal((16, 16), dtype=np.float32)
-    coarse = np.tile(coarse, (2, 2))
-    coarse = as_f32(cv2.resize(coarse, (2 * n, 2 * n), interpolation=cv2.INTER_CUBIC))[
-        n // 2 : n // 2 + n, n // 2 : n // 2 + n
+    # Large-scale blotches: a 16 x 16 periodic grid of normals, cubic-interpolated (32 texels per cell).
+    coarse = np.pad(rng.standard_normal((16, 16), dtype=np.float32), 2, mode="wrap")
+    coarse = as_f32(cv2.resize(coarse, (20 * 32, 20 * 32), interpolation=cv2.INTER_CUBIC))[
+        64 : 64 + n, 64 : 64 + n
     ]
     tex = fine / max(float(fine.std()), 1e-6) * 0.7 + coarse / max(float(coarse.std()), 1e-6) * 0.5
     out = 1.0 + contrast * tex
@@ -195,22 +224,30 @@ def splat(shape: tuple[int, int], px: FloatArray, energy: FloatArray, sigma_px: 
         if x1 < x0 or y1 < y0:
             continue
         bw, bh = x1 - x0 + 1, y1 - y0 + 1
-        lx, ly = p[:, 0] - x0, p[:, 1] - y0
+        # Wide spots (defocus, subsurface, ghosts) are splatted and blurred on a grid k times coarser and
+        # enlarged bilinearly: same centroid, energy and variance (the two bilinear steps add about k^2 / 4 px^2,
+        # taken out of the blur), at a fraction of the cost of a wide blur over a wide box.
+        k = 1 if s < 4.0 else (2 if s < 8.0 else 4)
+        bwl, bhl = (bw, bh) if k == 1 else ((bw + k - 1) // k + 1, (bh + k - 1) // k + 1)
+        lx = (p[:, 0] - x0 + 0.5) / k - 0.5
+        ly = (p[:, 1] - y0 + 0.5) / k - 0.5
         ix, iy = np.floor(lx).astype(np.int64), np.floor(ly).astype(np.int64)
         fx, fy = lx - ix, ly - iy
         e = energy[sel]
-        acc = np.zeros(bw * bh, np.float64)
-        for dx, dy, wgt in (
-            (0, 0, (1 - fx) * (1 - fy)),
-            (1, 0, fx * (1 - fy)),
-            (0, 1, (1 - fx) * fy),
-            (1, 1, fx * fy),
-        ):
-            cx, cy = ix + dx, iy + dy
-            inside = (cx >= 0) & (cx < bw) & (cy >= 0) & (cy < bh)
-            acc += np.bincount(cy[inside] * bw + cx[inside], weights=(e * wgt)[inside], minlength=bw * bh)
-        layer = acc.reshape(bh, bw).astype(np.float32)
-        layer = as_f32(cv2.GaussianBlur(layer, (0, 0), s, borderType=cv2.BORDER_CONSTANT))
+        # the four bilinear corners in one bincount (spots near the image border may fall partly outside)
+        cx = np.concatenate([ix, ix + 1, ix, ix + 1])
+        cy = np.concatenate([iy, iy, iy + 1, iy + 1])
+        wgt = np.concatenate([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]) * np.tile(e, 4)
+        inside = (cx >= 0) & (cx < bwl) & (cy >= 0) & (cy < bhl)
+        acc = np.bincount(cy[inside] * bwl + cx[inside], weights=wgt[inside], minlength=bwl * bhl)
+        layer = acc.reshape(bhl, bwl).astype(np.float32)
+        if k == 1:
+            layer = as_f32(cv2.GaussianBlur(layer, (0, 0), s, borderType=cv2.BORDER_CONSTANT))
+        else:
+            s_low = math.sqrt(s * s + 1.0 / 6.0 - k * k / 4.0) / k
+            layer = as_f32(cv2.GaussianBlur(layer, (0, 0), s_low, borderType=cv2.BORDER_CONSTANT))
+            layer = as_f32(cv2.resize(layer, (bwl * k, bhl * k), interpolation=cv2.INTER_LINEAR))
+            layer = layer[:bh, :bw] * np.float32(1.0 / (k * k))
         out[y0 : y1 + 1, x0 : x1 + 1] += layer
     return out
 
@@ -250,17 +287,22 @@ def sensor_to_dn(
     effects: Effects,
     rng: np.random.Generator,
     bright_roi: tuple[slice, slice] | None = None,
+    gain_map: F32 | None = None,
 ) -> NDArray[np.uint8]:
     """Electrons -> 8-bit DN: PRNU, blooming, shot and read noise, DSNU, black level, quantisation.
 
     Works in place on ``electrons`` (the caller's scratch image). ``bright_roi`` bounds where pixels can
-    saturate (the stripe); None searches the whole image.
+    saturate (the stripe); None searches the whole image. ``gain_map`` (``pixel_gain``: vignetting x PRNU)
+    replaces the PRNU map when given.
     """
-    e = electrons
+    e = electrons if electrons.flags.c_contiguous else np.ascontiguousarray(electrons)
     fw = np.float32(spec.full_well_e)
     offset_map = None
     if effects.fixed_pattern:
-        gain_map, offset_map = fixed_pattern(spec)
+        prnu_map, offset_map = fixed_pattern(spec)
+        if gain_map is None:
+            e *= prnu_map
+    if gain_map is not None:
         e *= gain_map
     if effects.blooming:
         roi = None
@@ -275,20 +317,24 @@ def sensor_to_dn(
             excess = np.maximum(e[roi] - fw, 0.0)
             spill = cv2.GaussianBlur(np.ascontiguousarray(excess), (0, 0), sigmaX=1.2, sigmaY=4.0)
             e[roi] += np.float32(effects.bloom_fraction) * spill
-    np.minimum(e, np.float32(1.6) * fw, out=e)
+    # cv2.min / cv2.max with a scalar are several times faster than np.minimum / np.maximum here
+    cv2.min(e, 1.6 * float(fw), dst=e)
     if effects.shot_noise or effects.read_noise:
-        sd = np.maximum(e, 0.0) if effects.shot_noise else np.zeros_like(e)
+        sd = as_f32(cv2.max(e, 0.0)) if effects.shot_noise else np.zeros_like(e)
         if effects.read_noise:
             sd += np.float32(spec.read_noise_e**2)
         np.sqrt(sd, out=sd)
         sd *= fast_normal(rng, e.shape)
         e += sd
-    e *= np.float32((255.0 - spec.black_level_dn) / spec.full_well_e)
+    scale = (255.0 - spec.black_level_dn) / spec.full_well_e
     if offset_map is not None:
-        e += offset_map  # includes the black level
+        cv2.scaleAdd(e, scale, offset_map, dst=e)  # e * scale + offset (includes the black level)
     else:
+        e *= np.float32(scale)
         e += np.float32(spec.black_level_dn)
+    cv2.max(e, 0.0, dst=e)
     if effects.quantise:
-        np.rint(e, out=e)
-    np.clip(e, 0, 255, out=e)
+        # rounds half to even like np.rint and saturates at 255, in one pass
+        return np.asarray(cv2.convertScaleAbs(e), dtype=np.uint8)
+    cv2.min(e, 255.0, dst=e)
     return e.astype(np.uint8)

@@ -31,9 +31,9 @@ from simulators.optics.imaging import (
     sample_texture,
     sensor_to_dn,
     speckle,
+    pixel_gain,
     splat,
     substrate_texture,
-    vignetting,
 )
 from simulators.optics.rig import Rig, default_rig
 from simulators.optics.scene import cast, occluded
@@ -44,6 +44,9 @@ from station.geometry import FloatArray, compose, invert, transform_points
 from station.measure.bead import bead_height_mm, bead_width_mm, cross_section_area_mm2
 
 AMBIENT_GRID_PX = 12
+# The ambient glue layer interpolates the bead's width/height/offset along the seam every 0.05 mm (errors
+# ~1e-4 mm at the sharpest defect, invisible at 0.24 mm per pixel; the laser stripe and truth are exact).
+AMBIENT_PROFILE_STEP_MM = 0.05
 BOARD_MM_PER_TEXEL = 0.03
 BACKGROUND_ALBEDO = 0.03
 CEILING_LIGHT_BASE = np.array([0.25, 0.35, 1.0]) / np.linalg.norm([0.25, 0.35, 1.0])
@@ -430,6 +433,20 @@ def _substrate_grid(
     return best_t, best_obj
 
 
+def _forward_normals(part: Part, x: FloatArray, y: FloatArray, thickness: FloatArray) -> FloatArray:
+    """Unit surface normals (part frame) by forward differences where the glue thickness is already known
+    (two surface evaluations instead of four; the 1 um step makes the difference to central ones negligible
+    for shading)."""
+    step = 1e-3
+    sub = part.substrate.height_mm
+    z0 = sub(x, y) + thickness
+    zx = sub(x + step, y) + part.glue_thickness_and_edge(x + step, y, AMBIENT_PROFILE_STEP_MM)[0]
+    zy = sub(x, y + step) + part.glue_thickness_and_edge(x, y + step, AMBIENT_PROFILE_STEP_MM)[0]
+    n = np.stack([-(zx - z0) / step, -(zy - z0) / step, np.ones_like(z0)], axis=-1)
+    out: FloatArray = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    return out
+
+
 def _glue_layer(
     part: Part,
     qx: F32,
@@ -444,35 +461,91 @@ def _glue_layer(
 
     Per pixel: the bare-substrate hit (qx, qy) is moved back along the viewing ray to the glue's height
     (two fixed-point steps: parallax of the bead), the coverage comes from the exact signed distance to the
-    glue's edge over the pixel footprint ``pixel_mm``, and the normal from central differences. Only the
+    glue's edge over the pixel footprint ``pixel_mm``, and the normal from forward differences. Only the
     ``candidates`` are evaluated.
     """
     shape = qx.shape
-    x = qx.ravel().astype(np.float64)
-    y = qy.ravel().astype(np.float64)
-    near = np.flatnonzero(candidates.ravel())
-    cover = np.zeros(x.size, np.float32)
-    value = np.zeros(x.size, np.float32)
+    # inputs may be channel views of one multi-channel image: gather the candidates, never copy it all
+    near = np.flatnonzero(candidates.reshape(-1))
+    cover = np.zeros(qx.size, np.float32)
+    value = np.zeros(qx.size, np.float32)
     if len(near) == 0:
         return cover.reshape(shape), value.reshape(shape)
-    rx, ry, rz = (r.ravel()[near].astype(np.float64) for r in ray_part)
+    rx, ry, rz = (r.reshape(-1)[near].astype(np.float64) for r in ray_part)
     back = 1.0 / np.maximum(np.abs(rz), 0.05)
-    x0, y0 = x[near], y[near]
-    b = part.bead_thickness(x0, y0)
-    xs, ys = x0, y0
-    for _ in range(2):
-        xs, ys = x0 - b * back * rx, y0 - b * back * ry
-        b = part.bead_thickness(xs, ys)
-    edge = part.glue_edge_mm(xs, ys)
+    x0 = qx.reshape(-1)[near].astype(np.float64)
+    y0 = qy.reshape(-1)[near].astype(np.float64)
+    b, edge = part.glue_thickness_and_edge(x0, y0, AMBIENT_PROFILE_STEP_MM)
+    xs, ys = x0.copy(), y0.copy()
+    # Where the bare-substrate hit carries no glue the parallax shift is zero and the fixed point is reached
+    # at once; only glue pixels iterate.
+    act = np.flatnonzero(b > 0.0)
+    if len(act):
+        xa, ya, ba = x0[act], y0[act], b[act]
+        for i in range(2):
+            xa = x0[act] - ba * back[act] * rx[act]
+            ya = y0[act] - ba * back[act] * ry[act]
+            tb, te = part.glue_thickness_and_edge(xa, ya, AMBIENT_PROFILE_STEP_MM)
+            ba = tb
+            if i == 1:
+                edge[act] = te
+        xs[act], ys[act], b[act] = xa, ya, ba
     c = np.clip(0.5 + edge / pixel_mm, 0.0, 1.0)
     on = c > 0.0
     idx = near[on]
     if len(idx):
-        n = part.normals(xs[on], ys[on])
+        n = _forward_normals(part, xs[on], ys[on], b[on])
         shade = 0.45 + 0.55 * np.clip(n @ light_dir_part, 0.0, 1.0)
         cover[idx] = c[on]
         value[idx] = glue_albedo * shade
     return cover.reshape(shape), value.reshape(shape)
+
+
+def _remap_grids(
+    grids: tuple[FloatArray, ...], shape: tuple[int, int], mx: F32, my: F32
+) -> list[F32]:
+    """Bilinear interpolation of several flat grids (``shape``) at the maps, four channels per remap.
+
+    Returns channel views of the remapped images (strided; numpy and remap read them as they are).
+    """
+    out: list[F32] = []
+    for k in range(0, len(grids), 4):
+        chunk = grids[k : k + 4]
+        if len(chunk) == 1:
+            out.append(as_f32(cv2.remap(chunk[0].reshape(shape).astype(np.float32), mx, my, cv2.INTER_LINEAR)))
+            continue
+        stack = np.zeros((*shape, 4), np.float32)  # 4 channels remap faster than 2 or 3
+        for c, g in enumerate(chunk):
+            stack[..., c] = g.reshape(shape)
+        res = as_f32(cv2.remap(stack, mx, my, cv2.INTER_LINEAR))
+        out.extend(res[..., c] for c in range(len(chunk)))
+    return out
+
+
+def _blend_glue(amb: F32, cover_q: F32, glue_val: F32) -> None:
+    """Blend the quarter-resolution glue layer into the half-resolution image, in place, only within the
+    glue's bounding box (with a zero margin, so the result equals resizing the whole layer)."""
+    rows = np.flatnonzero(cover_q.max(axis=1) > 0)
+    if len(rows) == 0:
+        return
+    cols = np.flatnonzero(cover_q[rows[0] : rows[-1] + 1].max(axis=0) > 0)
+    qh, qw = cover_q.shape
+    r0, r1 = max(int(rows[0]) - 2, 0), min(int(rows[-1]) + 3, qh)
+    c0, c1 = max(int(cols[0]) - 2, 0), min(int(cols[-1]) + 3, qw)
+    hh, hw = amb.shape
+    # half-res pixels [2 r0, 2 r1) sit over quarter-res pixels [r0, r1); clip to the half-res image
+    y0, y1, x0, x1 = 2 * r0, min(2 * r1, hh), 2 * c0, min(2 * c1, hw)
+    cq = np.ascontiguousarray(cover_q[r0:r1, c0:c1])
+    vq = np.ascontiguousarray(glue_val[r0:r1, c0:c1])
+    size = (2 * (c1 - c0), 2 * (r1 - r0))
+    cover = as_f32(cv2.resize(cq, size, interpolation=cv2.INTER_LINEAR))[: y1 - y0, : x1 - x0]
+    val = as_f32(cv2.resize(vq, size, interpolation=cv2.INTER_LINEAR))[: y1 - y0, : x1 - x0]
+    weight = as_f32(cv2.resize((cq > 0).astype(np.float32), size, interpolation=cv2.INTER_LINEAR))
+    weight = weight[: y1 - y0, : x1 - x0]
+    # the resized value is diluted by the zeros outside the glue: undo it
+    val = np.where(weight > 1e-3, val / np.maximum(weight, 1e-3), 0.0).astype(np.float32)
+    box = amb[y0:y1, x0:x1]
+    box[...] = cover * val + (1.0 - cover) * box
 
 
 def _ambient_electrons(
@@ -521,64 +594,73 @@ def _ambient_electrons(
         shade = 0.45 + 0.55 * np.clip(nn @ light_part, 0.0, 1.0)
         glossy = sub.gloss * np.clip(np.sum(nn * view_part, axis=1), 0.0, 1.0) ** 8
         value[sel] = sub.albedo * shade + glossy
-    field = _uneven(rng, (gh, gw), effects.ambient_unevenness).astype(np.float32)
+    field = _uneven(rng, (gh, gw), effects.ambient_unevenness)
     # Ambient light is smooth and the substrate texture has 0.12 mm texels (about 2 px): build it at half
-    # resolution and enlarge once at the end.
+    # resolution and enlarge once at the end. Grid quantities are interpolated four at a time (one remap of
+    # a 4-channel grid costs little more than one of a single channel).
     hw, hh = (w + 1) // 2, (h + 1) // 2
     mx, my = _grid_maps(hw, hh, step / 2)
 
-    def up(grid: FloatArray) -> F32:
-        return as_f32(cv2.remap(grid.reshape(gh, gw).astype(np.float32), mx, my, cv2.INTER_LINEAR))
+    def up_many(*grids: FloatArray) -> list[F32]:
+        return _remap_grids(grids, (gh, gw), mx, my)
 
-    amb = up(value)
+    part = None
+    pi = -1
+    q = pts
     if world.parts and np.any(part_obj >= 0):
         counts = np.bincount(part_obj[part_obj >= 0], minlength=len(world.parts))
         pi = int(np.argmax(counts))
         part = world.parts[pi]
         this2part = compose(invert(part.part2base), this2base)
         q = transform_points(this2part, pts)
-        on_part = up((part_obj == pi).astype(np.float64))
-        if effects.texture:
-            tex = substrate_texture(
-                part.substrate.texture_seed, part.substrate.texture_contrast, part.substrate.brushed
-            )
-            n_tex = tex.shape[0]
-            qx, qy = up(q[:, 0]), up(q[:, 1])
-            fu = as_f32(np.mod(qx / np.float32(TEXTURE_MM_PER_TEXEL), n_tex))
-            fv = as_f32(np.mod(qy / np.float32(TEXTURE_MM_PER_TEXEL), n_tex))
-            tex_half = as_f32(cv2.remap(tex, fu, fv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
-            amb = as_f32(amb * (1.0 + on_part * (tex_half - 1.0)))
-        has_glue = part.bead is not None or part.blobs
-        if has_glue:
-            # Glue at quarter resolution (0.24 mm per pixel), blended in as a coverage map.
-            qw, qh = (w + 3) // 4, (h + 3) // 4
-            mqx, mqy = _grid_maps(qw, qh, step / 4)
-
-            def up4(grid: FloatArray) -> F32:
-                return as_f32(cv2.remap(grid.reshape(gh, gw).astype(np.float32), mqx, mqy, cv2.INTER_LINEAR))
-
-            r_part = rays @ this2part[:3, :3].T
-            ray_q = (up4(r_part[:, 0]), up4(r_part[:, 1]), up4(r_part[:, 2]))
-            glue = GLUE_OPTICS[part.bead.glue].albedo if part.bead is not None else 0.3
-            light_part = part.part2base[:3, :3].T @ light_base
-            # only pixels whose grid cell is within reach of glue (bead reach + parallax + a cell)
-            reach = 0.8 * part.max_bead_height_mm() + 2.0 * step * float(np.median(t)) / spec.focal_px
-            grid_near = (part.material_margin_mm(q[:, 0], q[:, 1]) < reach) & (part_obj == pi)
-            candidates = up4(grid_near.astype(np.float64)) > 0.0
-            pixel_mm = 4.0 * float(np.median(t)) / spec.focal_px
-            cover_q, glue_val = _glue_layer(
-                part, up4(q[:, 0]), up4(q[:, 1]), ray_q, light_part, glue, candidates, pixel_mm
-            )
-            if np.any(cover_q > 0):
-                cover = as_f32(cv2.resize(cover_q, (hw, hh), interpolation=cv2.INTER_LINEAR))
-                val = as_f32(cv2.resize(glue_val, (hw, hh), interpolation=cv2.INTER_LINEAR))
-                weight = as_f32(
-                    cv2.resize((cover_q > 0).astype(np.float32), (hw, hh), interpolation=cv2.INTER_LINEAR)
-                )
-                # the resized value is diluted by the zeros outside the glue: undo it
-                val = np.where(weight > 1e-3, val / np.maximum(weight, 1e-3), 0.0).astype(np.float32)
-                amb = as_f32(cover * val + (1.0 - cover) * amb)
-    amb = as_f32(amb * up(field.astype(np.float64)))
+    if part is not None and effects.texture:
+        tex = substrate_texture(
+            part.substrate.texture_seed, part.substrate.texture_contrast, part.substrate.brushed
+        )
+        n_tex = tex.shape[0]
+        # texel coordinates (linear in the pixel, so interpolated from the grid), wrapped into [0, n) per
+        # pixel: remap's BORDER_WRAP is slow when many pixels fall outside the texture
+        u = q[:, 0] / TEXTURE_MM_PER_TEXEL
+        v = q[:, 1] / TEXTURE_MM_PER_TEXEL
+        amb, on_part, fu, fv = up_many(value, (part_obj == pi).astype(np.float64), u, v)
+        amb = amb.copy()  # the image being built: contiguous
+        maps = []
+        for f in (fu, fv):
+            tiles = f * np.float32(1.0 / n_tex)
+            np.floor(tiles, out=tiles)
+            tiles *= np.float32(n_tex)
+            maps.append(as_f32(f - tiles))
+        tex_half = as_f32(cv2.remap(tex, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
+        tex_half -= np.float32(1.0)
+        tex_half *= on_part
+        tex_half += np.float32(1.0)
+        amb *= tex_half
+        (field_half,) = up_many(field)
+    else:
+        amb, field_half = (a.copy() for a in up_many(value, field))
+    if part is not None and (part.bead is not None or part.blobs):
+        # Glue at quarter resolution (0.24 mm per pixel), blended in as a coverage map.
+        qw, qh = (w + 3) // 4, (h + 3) // 4
+        mqx, mqy = _grid_maps(qw, qh, step / 4)
+        r_part = rays @ this2part[:3, :3].T
+        glue = GLUE_OPTICS[part.bead.glue].albedo if part.bead is not None else 0.3
+        light_part = part.part2base[:3, :3].T @ light_base
+        # only pixels whose grid cell is within reach of glue (bead reach + parallax + a cell)
+        t_median = float(np.median(t))
+        reach = 0.8 * part.max_bead_height_mm() + 2.0 * step * t_median / spec.focal_px
+        grid_near = (part.material_margin_mm(q[:, 0], q[:, 1]) < reach) & (part_obj == pi)
+        rx4, ry4, rz4, near4, qx4, qy4 = _remap_grids(
+            (r_part[:, 0], r_part[:, 1], r_part[:, 2], grid_near.astype(np.float64), q[:, 0], q[:, 1]),
+            (gh, gw),
+            mqx,
+            mqy,
+        )
+        pixel_mm = 4.0 * t_median / spec.focal_px
+        cover_q, glue_val = _glue_layer(
+            part, qx4, qy4, (rx4, ry4, rz4), light_part, glue, near4 > 0.0, pixel_mm
+        )
+        _blend_glue(amb, cover_q, glue_val)
+    amb *= field_half
     depth = float(np.median(pts[part_obj >= 0, 2])) if np.any(part_obj >= 0) else spec.focus_distance_mm
     sig2 = spec.psf_sigma_px**2
     if effects.defocus:
@@ -820,22 +902,23 @@ def render_pair_at(
         spec = rig.camera_spec(side)
         cam = rig.left if side == "left" else rig.right
         w, h = cam.image_size_px
-        e = np.zeros((h, w), np.float32)
         bright: tuple[slice, slice] | None = (slice(0, 0), slice(0, 0))
         if level > 0:
-            e += _ambient_electrons(
-                world, cam2base, rig, side, eff, level * exposure_scale * spec.full_well_e, gen
-            )
+            e = _ambient_electrons(world, cam2base, rig, side, eff, level * exposure_scale * spec.full_well_e, gen)
+            e = np.ascontiguousarray(e, dtype=np.float32)
             if level > 0.3 or world.boards:
                 bright = None  # bright scenes may saturate anywhere
+        else:
+            e = np.zeros((h, w), np.float32)
         if light is not None:
             stripe_e, stripe_roi = _stripe_electrons(world, cam2base, rig, side, light, eff, exposure, gen)
-            e += stripe_e
+            lit = roi_of(stripe_e, 0.0, 0)  # the stripe image is exactly 0 outside its spots' boxes
+            if lit is not None:
+                e[lit] += stripe_e[lit]
             if bright is not None:
                 bright = stripe_roi if stripe_roi is not None else bright
-        if eff.vignetting:
-            e *= vignetting(cam)
-        images.append(sensor_to_dn(e, spec, eff, gen, bright))
+        # vignetting x PRNU in one cached map
+        images.append(sensor_to_dn(e, spec, eff, gen, bright, gain_map=pixel_gain(cam, spec, eff)))
     truth = truth_dict(rig, world, section)
     vis_l = vis_r = None
     profile = None

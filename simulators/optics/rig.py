@@ -200,10 +200,17 @@ def default_rig() -> Rig:
 
 
 def load_rig_spec(path: str | Path) -> RigSpec:
-    """Read a rig spec YAML (a ``rig:`` mapping, or the spec at the top level); errors name the field."""
+    """Read a rig spec YAML (a ``rig:`` mapping, or the spec at the top level); errors name the field.
+
+    ``rig: other.yaml`` (as in configs/sim-cell/world.yaml) follows the reference, relative to the file.
+    """
     p = Path(path)
     doc = read_yaml_mapping(p, code=ErrorCode.CONFIG)
     body: Any = doc.get("rig", doc)
+    if isinstance(body, str):
+        return load_rig_spec(p.parent / body)
+    if not isinstance(body, dict):
+        raise FileFieldError(str(p), "rig", "a mapping or a path to a rig YAML", code=ErrorCode.CONFIG)
     body = {k: v for k, v in body.items() if k not in ("provenance", "note")}
     try:
         return RigSpec.model_validate(body)

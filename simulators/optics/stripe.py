@@ -83,7 +83,7 @@ def sample_stripe(world: World, cam2base: FloatArray, rig: Rig) -> Stripe:
     """Dense stripe samples over the part of the fan that either camera can see."""
     half = np.radians(rig.spec.laser.fan_angle_deg) / 2.0
     theta0 = np.linspace(-half, half, COARSE_SAMPLES)
-    _, pts0, _ = cast_fan(world, cam2base, rig, theta0)
+    hits0, pts0, d0 = cast_fan(world, cam2base, rig, theta0)
     pl, pr = _pixels_both(rig, pts0)
     in_l = rig.left.contains(np.nan_to_num(pl, nan=-1e9), -30.0)
     in_r = rig.right.contains(np.nan_to_num(pr, nan=-1e9), -30.0)
@@ -102,9 +102,19 @@ def sample_stripe(world: World, cam2base: FloatArray, rig: Rig) -> Stripe:
     widths = np.repeat(np.diff(th) / n_sub, n_sub)
     offsets = np.arange(int(n_sub.sum())) - np.repeat(np.cumsum(n_sub) - n_sub, n_sub)
     theta = np.concatenate([starts + offsets * widths, th[-1:]])
-    hits, pts, d = cast_fan(world, cam2base, rig, theta)
+    # The coarse nodes are samples too (offset 0 of each interval, and the last node): reuse their hits
+    # and cast only the new rays (a ray's hit does not depend on the other rays of the batch).
+    node = np.concatenate([offsets == 0, [True]])
+    pts = np.empty((len(theta), 3))
+    d = np.empty((len(theta), 3))
+    obj = np.empty(len(theta), np.int64)
+    node_src = np.arange(i0, i1 + 1)
+    pts[node], d[node], obj[node] = pts0[node_src], d0[node_src], hits0.obj[node_src]
+    if np.any(~node):
+        hits_new, pts_new, d_new = cast_fan(world, cam2base, rig, theta[~node])
+        pts[~node], d[~node], obj[~node] = pts_new, d_new, hits_new.obj
     o, _ = laser_rays(rig, theta[:1])
-    return Stripe(theta, pts, hits.obj, o, d)
+    return Stripe(theta, pts, obj, o, d)
 
 
 # ------------------------------------------------------------------------------------------- key points

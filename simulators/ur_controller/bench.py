@@ -8,6 +8,7 @@ runs (analytic IK every cycle), and the receive stream's distinct states per sec
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import subprocess
@@ -49,7 +50,7 @@ def _cpu_s(pid: int) -> float:
 
 
 def _gaps_ms(stamps: list[float]) -> dict[str, float]:
-    gaps = sorted((b - a) * 1000.0 for a, b in zip(stamps, stamps[1:], strict=False))
+    gaps = sorted((b - a) * 1000.0 for a, b in itertools.pairwise(stamps))
     if not gaps:
         return {}
     return {

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from simulators.ur_controller.arm import Arm, matrix_to_pose_m
-from simulators.ur_controller.dashboard import DashboardConnection
+from simulators.ur_controller.dashboard import DashboardConnection, dashboard_answer
 from simulators.ur_controller.emulator import ScriptEmulator
 from simulators.ur_controller.faults import (
     DROP_TARGETS,
@@ -34,6 +34,20 @@ from simulators.ur_controller.faults import (
     duration_param,
 )
 from simulators.ur_controller.listener import Listener
+from simulators.ur_controller.modes import (
+    IDLE,
+    NORMAL,
+    PAUSED,
+    PLAYING,
+    POWER_OFF,
+    POWER_ON,
+    PROTECTIVE_STOP,
+    ROBOT_EMERGENCY_STOP,
+    RUNNING,
+    SAFEGUARD_STOP,
+    SAFETY_BITS,
+    STOPPED,
+)
 from simulators.ur_controller.rtde_server import RtdeConnection
 from simulators.ur_controller.script_upload import ProgramAssembler, UploadedProgram
 from station import kinematics
@@ -42,35 +56,6 @@ from station.geometry import interpolate_transform
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
-# runtime_state
-STOPPING, STOPPED, PLAYING, PAUSING, PAUSED, RESUMING = 0, 1, 2, 3, 4, 5
-# robot_mode
-POWER_OFF, POWER_ON, IDLE, RUNNING = 3, 4, 5, 7
-ROBOT_MODE_NAMES = {
-    -1: "NO_CONTROLLER",
-    0: "DISCONNECTED",
-    1: "CONFIRM_SAFETY",
-    2: "BOOTING",
-    3: "POWER_OFF",
-    4: "POWER_ON",
-    5: "IDLE",
-    6: "BACKDRIVE",
-    7: "RUNNING",
-}
-# safety_mode
-NORMAL, PROTECTIVE_STOP, SAFEGUARD_STOP, ROBOT_EMERGENCY_STOP = 1, 3, 5, 7
-SAFETY_MODE_NAMES = {
-    1: "NORMAL",
-    2: "REDUCED",
-    3: "PROTECTIVE_STOP",
-    4: "RECOVERY",
-    5: "SAFEGUARD_STOP",
-    6: "SYSTEM_EMERGENCY_STOP",
-    7: "ROBOT_EMERGENCY_STOP",
-    8: "VIOLATION",
-    9: "FAULT",
-}
-SAFETY_BITS = {NORMAL: 1, PROTECTIVE_STOP: 4, SAFEGUARD_STOP: 16, ROBOT_EMERGENCY_STOP: 64 | 128}
 # inputs the control interface and the IO interface write, for IN_USE ownership
 _OWNED_PREFIXES = ("input_", "standard_", "configurable_", "tool_", "speed_slider", "external_force")
 
@@ -151,6 +136,8 @@ class URControllerSim:
         self._program_start_at: float | None = None
         self._protective_stop_at = 0.0
         self._owners: dict[str, RtdeConnection] = {}
+        self._conn_numbers: dict[RtdeConnection, int] = {}
+        self.setup_log: list[tuple[int, str, list[str]]] = []
         self._rtde: list[RtdeConnection] = []
         self._others: list[DashboardConnection | _ScriptConnection] = []
         self._conn_lock = threading.Lock()
@@ -216,32 +203,38 @@ class URControllerSim:
 
     # ================================================================== cycle
     def _run(self) -> None:
+        """Fixed-period cycle, like the real controller: the state for cycle time t_k is computed ahead,
+        published (history + stream) the moment t_k arrives, then the state for t_k+1 is computed. So each
+        state is exactly the motion integrated to its stamp, and it leaves with almost no delay after it
+        (the stream latency does not include this cycle's IK)."""
         period = 1.0 / self.frequency_hz
-        next_t = time.monotonic()
-        last = next_t
+        t_k = time.monotonic()
+        with self.lock:
+            self._step(0.0, t_k)
+            prepared = self._prepare(t_k)
         while not self.stopping:
-            now = time.monotonic()
-            dt = min(max(now - last, 0.0), 0.02)
-            last = now
-            with self.lock:
-                self._step(dt, now)
-                # the new state exists from the moment it has been computed: stamp it then, so the
-                # stream's latency excludes this cycle's own computation (IK during moveL)
-                stamp = time.monotonic()
-                snapshot = self._snapshot(stamp) if self._rtde else None
-                tcp = self.arm.tcp2base().copy()
-            self._record(stamp, tcp)
-            if snapshot is not None and not self.faults.frozen(now):
-                extra = self.faults.slow_divider(now, self.frequency_hz)
+            delay = t_k - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            snapshot, tcp = prepared
+            self._record(t_k, tcp)
+            if snapshot is not None and not self.faults.frozen(t_k):
+                extra = self.faults.slow_divider(t_k, self.frequency_hz)
                 for conn in list(self._rtde):
                     conn.on_cycle(snapshot, self.cycle_count, extra)
             self.cycle_count += 1
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.1:
-                next_t = time.monotonic()
+            t_next = t_k + period
+            now = time.monotonic()
+            if now > t_next + 0.1:  # fell far behind (machine overloaded): restart the grid from now
+                t_next = now
+            with self.lock:
+                self._step(min(t_next - t_k, 0.02), t_next)
+                prepared = self._prepare(t_next)
+            t_k = t_next
+
+    def _prepare(self, t_s: float) -> tuple[dict[str, Any] | None, FloatArray]:
+        snapshot = self._snapshot(t_s) if self._rtde else None
+        return snapshot, self.arm.tcp2base().copy()
 
     def _step(self, dt: float, now: float) -> None:
         event = self.arm.step(dt)
@@ -333,9 +326,11 @@ class URControllerSim:
 
     # ================================================================== poses for the simulated cell
     def tcp2base_now(self) -> FloatArray:
-        """The TCP pose right now (4 x 4, mm), for in-process consumers such as the virtual camera."""
-        with self.lock:
-            out: FloatArray = self.arm.tcp2base().copy()
+        """The TCP pose right now (4 x 4, mm): the last published cycle, for in-process consumers such as
+        the virtual camera (the cycle being prepared, up to one period ahead, is not visible yet)."""
+        with self._history_lock:
+            i = (self._history.count - 1) % self._history.capacity
+            out: FloatArray = self._history.pose[i].copy()
             return out
 
     def q_now(self) -> FloatArray:
@@ -381,6 +376,13 @@ class URControllerSim:
                     if n.startswith(_OWNED_PREFIXES):
                         self._owners[n] = conn
         return taken
+
+    def log_setup(self, conn: RtdeConnection, request: str, names: list[str]) -> None:
+        """Record every recipe request (connection number, "O"/"I", names): the client's wire contract."""
+        with self.lock:
+            if conn not in self._conn_numbers:
+                self._conn_numbers[conn] = len(self._conn_numbers) + 1
+            self.setup_log.append((self._conn_numbers[conn], request, list(names)))
 
     def release_inputs(self, conn: RtdeConnection) -> None:
         with self.lock:
@@ -569,101 +571,8 @@ class URControllerSim:
     # ================================================================== dashboard
     def dashboard_command(self, cmd: str) -> tuple[str, bool]:
         """The answer line to one dashboard command, and whether to close the connection after it."""
-        low = cmd.lower()
-        v = self.config.version
         with self.lock:
-            if low == "polyscopeversion":
-                return f"URSoftware {v[0]}.{v[1]}.{v[2]}.{v[3]} (Dec 01 2023)", False
-            if low == "get serial number":
-                return self.config.serial_number, False
-            if low == "is in remote control":
-                return ("true" if self.faults.remote_control else "false"), False
-            if low == "stop":
-                if self.runtime_state in (PLAYING, PAUSED):
-                    self.end_program("dashboard stop")
-                return "Stopped", False
-            if low == "play":
-                return self._dashboard_play(), False
-            if low == "pause":
-                if self.runtime_state == PLAYING:
-                    self.arm.request_stop(None)
-                    self.runtime_state = PAUSED
-                return "Pausing program", False
-            if low == "unlock protective stop":
-                return self._dashboard_unlock(), False
-            if low == "running":
-                return f"Program running: {str(self.runtime_state == PLAYING).lower()}", False
-            if low == "programstate":
-                state = {PLAYING: "PLAYING", PAUSED: "PAUSED"}.get(self.runtime_state, "STOPPED")
-                name = self.program.name if self.program else "<unnamed>"
-                return f"{state} {name}", False
-            if low == "robotmode":
-                return f"Robotmode: {ROBOT_MODE_NAMES.get(self.robot_mode, 'RUNNING')}", False
-            if low == "safetymode":
-                return f"Safetymode: {SAFETY_MODE_NAMES.get(self.safety_mode, 'NORMAL')}", False
-            if low == "safetystatus":
-                return f"Safetystatus: {SAFETY_MODE_NAMES.get(self.safety_mode, 'NORMAL')}", False
-            if low == "power on":
-                if self.robot_mode == POWER_OFF and not self.faults.estop_pressed:
-                    self.robot_mode = IDLE
-                return "Powering on", False
-            if low == "power off":
-                self.end_program("power off")
-                self.robot_mode = POWER_OFF
-                return "Powering off", False
-            if low == "brake release":
-                if self.robot_mode == IDLE:
-                    self.robot_mode = RUNNING
-                return "Brake releasing", False
-            if low == "close safety popup":
-                return "closing safety popup", False
-            if low == "restart safety":
-                if self.safety_mode not in (NORMAL, PROTECTIVE_STOP) and not self.faults.estop_pressed:
-                    self.safety_mode = NORMAL
-                    self.robot_mode = POWER_OFF
-                return "Restarting safety", False
-            if low == "get robot model":
-                return self.model.name.upper().rstrip("E"), False
-            if low == "get loaded program":
-                return f"Loaded program: {self.program.name if self.program else '<none>'}", False
-            if low.startswith("load "):
-                return f"Loading program: {cmd[5:].strip()}", False
-            if low == "isprogramsaved":
-                return "true rtde_control", False
-            if low.startswith("popup"):
-                return "showing popup", False
-            if low == "close popup":
-                return "closing popup", False
-            if low.startswith("addtolog"):
-                return "Added log message", False
-            if low == "quit":
-                return "Disconnected", True
-            if low == "shutdown":
-                return "Shutting down", True
-        return f"could not understand: '{cmd}'", False
-
-    def _dashboard_play(self) -> str:
-        if self.safety_mode != NORMAL or self.robot_mode != RUNNING or self.program is None:
-            return "Failed to execute: play"
-        if self.runtime_state == PAUSED and self.emulator is not None:
-            self.runtime_state = PLAYING
-            self.emulator.blocked = False
-            self.emulator.executing = False
-            self.emulator.start()
-        elif self.runtime_state != PLAYING:
-            self._program_start_at = time.monotonic() + self.config.script_start_delay_s
-        return "Starting program"
-
-    def _dashboard_unlock(self) -> str:
-        if self.safety_mode == PROTECTIVE_STOP:
-            if time.monotonic() - self._protective_stop_at < self.config.unlock_delay_s:
-                return (
-                    "Cannot unlock protective stop until 5s after occurrence. "
-                    "Always inspect cause of protective stop before unlocking"
-                )
-            self.safety_mode = NORMAL
-            self.events.append("protective stop unlocked")
-        return "Protective stop releasing"
+            return dashboard_answer(self, cmd)
 
     # ================================================================== port handlers
     def _serve_rtde(self, sock: socket.socket) -> None:

@@ -191,6 +191,7 @@ class RtdeConnection:
     def _setup_outputs(self, payload: bytes) -> None:
         (frequency_hz,) = struct.unpack(">d", payload[:8])
         names = rc.parse_names(payload[8:])
+        self.sim.log_setup(self, "O", names)
         types = self._types_for(names)
         if rc.NOT_FOUND not in types:
             self.output = rc.Recipe(1, names, types)
@@ -201,6 +202,7 @@ class RtdeConnection:
 
     def _setup_inputs(self, payload: bytes) -> None:
         names = rc.parse_names(payload)
+        self.sim.log_setup(self, "I", names)
         types = self._types_for(names)
         recipe_id = len(self.inputs) + 1
         if rc.NOT_FOUND not in types:

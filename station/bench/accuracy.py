@@ -140,20 +140,24 @@ def run_accuracy(
         if g not in GLUES:
             raise ConfigError(f"unknown glue {g!r}; expected some of {', '.join(GLUES)}")
     estimated: StereoCalibration | None = None
+    estimate_info: dict[str, Any] | None = None
     if calibration == "estimated":
-        if not stereo_file:
-            raise ConfigError(
-                "--calibration estimated needs --stereo FILE: a stereo.yaml estimated from rendered board "
-                "images (station calibrate stereo), measured against the true rig's images"
-            )
-        from station.calibration.files import load_stereo
+        if stereo_file:
+            from station.calibration.files import load_stereo
 
-        estimated = load_stereo(stereo_file)
+            estimated = load_stereo(stereo_file)
+        else:
+            from station.bench.estimate import estimate_stereo
+
+            if progress is not None:
+                progress("estimating the stereo calibration from rendered ChArUco views")
+            estimated, estimate_info = estimate_stereo(seed)
     elif calibration != "true":
         raise ConfigError(f"--calibration must be 'true' or 'estimated', got {calibration!r}")
     detector, detector_name = make_detector(model_dir, fallback_sigma_px=fallback_sigma_px, seed=seed)
     samples: list[_Sample] = []
     skipped = 0
+    render_errors: list[str] = []
     measurers: dict[int, dict[str, BeadMeasurer]] = {}
 
     def measurers_for(calib: StereoCalibration) -> dict[str, BeadMeasurer]:
@@ -170,7 +174,11 @@ def run_accuracy(
     t_start = time.perf_counter()
     for i in range(n):
         glue = glues[i % len(glues)]
-        pair = render_random_section(pair_seed(seed, i), glue=glue, bead_present=True)
+        try:
+            pair = render_random_section(pair_seed(seed, i), glue=glue, bead_present=True)
+        except Exception as exc:  # a renderer bug must not end a long run; it is counted and reported
+            render_errors.append(f"section {i}: {type(exc).__name__}: {exc}")
+            continue
         if not pair.truth.get("bead_present") or pair.truth.get("width_mm") is None:
             skipped += 1
             continue
@@ -194,12 +202,22 @@ def run_accuracy(
     for j in range(repeat_sections * len(glues) if repeats >= 2 else 0):
         glue = glues[j % len(glues)]
         sec_seed = pair_seed(seed, n + j)
-        world, cam2base, rig, _, _ = random_section_scene(sec_seed, glue=glue, bead_present=True, config=cfg)
+        try:
+            world, cam2base, rig, _, _ = random_section_scene(
+                sec_seed, glue=glue, bead_present=True, config=cfg
+            )
+        except Exception as exc:  # as above: counted, reported, the run goes on
+            render_errors.append(f"repeat bead {j}: {type(exc).__name__}: {exc}")
+            continue
         values: dict[tuple[str, str], list[float]] = {}
         for k in range(repeats):
-            pair = render_pair_at(
-                world, cam2base, rig, np.random.default_rng([sec_seed, k + 1]), effects=cfg.effects
-            )
+            try:
+                pair = render_pair_at(
+                    world, cam2base, rig, np.random.default_rng([sec_seed, k + 1]), effects=cfg.effects
+                )
+            except Exception as exc:
+                render_errors.append(f"repeat bead {j} render {k}: {type(exc).__name__}: {exc}")
+                break
             if not pair.truth.get("bead_present") or pair.truth.get("width_mm") is None:
                 break
             calib = estimated if estimated is not None else pair.stereo
@@ -219,10 +237,12 @@ def run_accuracy(
     return {
         "machine": machine_info(),
         "detector": detector_name,
-        "calibration": calibration if estimated is None else f"estimated:{stereo_file}",
+        "calibration": calibration if estimated is None else f"estimated:{stereo_file or 'rendered boards'}",
+        "calibration_estimate": estimate_info,
         "n_requested": n,
         "n_measured_sections": len(samples),
         "n_skipped_no_complete_section": skipped,
+        "render_errors": render_errors,
         "seed": seed,
         "repeats": repeats,
         "repeat_sections_per_glue": repeat_sections,

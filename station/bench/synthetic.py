@@ -190,17 +190,20 @@ class TruthDetection:
 
 
 class PerturbedTruthDetector:
-    """Stands in for the cascade in tests: the true key points plus seeded Gaussian noise.
+    """Stands in for the cascade in tests and the bench: the true key points plus seeded Gaussian noise.
 
     ``prime(image, keypoints_px, box_px)`` registers the truth of an image before the pipeline sees it (keyed
     by a fingerprint of its content, so a converted copy still matches); an unprimed image gets no
-    detection (a "no bead" image).
+    detection (a "no bead" image). The noise of a bead is a function of ``seed`` and the bead's true key
+    points, like a trained network whose error belongs to the bead and barely moves with image noise; so
+    re-renders of one bead get the same perturbation and the bench's repeatability measures the
+    measurement, not the stand-in.
     """
 
     def __init__(self, sigma_px: float = 1.5, seed: int = 0, offset_px: Sequence[float] = (0.0, 0.0)) -> None:
         self.sigma_px = sigma_px
+        self.seed = seed
         self.offset_px = np.asarray(offset_px, dtype=np.float64)
-        self._rng = np.random.default_rng(seed)
         self._truth: dict[bytes, tuple[FloatArray, tuple[float, float, float, float]]] = {}
 
     def prime(
@@ -229,5 +232,7 @@ class PerturbedTruthDetector:
         if entry is None:
             return []
         kp, box = entry
-        noisy = kp + self.offset_px + self._rng.normal(0.0, self.sigma_px, kp.shape)
+        key = [self.seed, *(int(v) for v in np.round(kp.ravel() * 10.0))]
+        noise = np.random.default_rng([abs(k) for k in key]).normal(0.0, self.sigma_px, kp.shape)
+        noisy = kp + self.offset_px + noise
         return [TruthDetection(box, 0.99, noisy)]

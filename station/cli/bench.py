@@ -51,7 +51,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--methods", default=None, help="comma-separated methods (default ours,refined,cascade,full-stripe)"
     )
     acc.add_argument("--calibration", choices=("true", "estimated"), default="true")
-    acc.add_argument("--stereo", default=None, help="estimated stereo.yaml (with --calibration estimated)")
+    acc.add_argument(
+        "--stereo",
+        default=None,
+        help="with --calibration estimated: a stereo.yaml to use (default: calibrate from rendered boards)",
+    )
     acc.add_argument("--models", default=None, help="cascade model folder (default: the shipped models)")
     acc.add_argument("--repeats", type=int, default=3, help="re-renders per bead for repeatability")
     acc.add_argument("--repeat-sections", type=int, default=5, help="beads per glue for repeatability")

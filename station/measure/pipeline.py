@@ -85,6 +85,7 @@ class PipelineSettings:
     toes: ToeSettings = field(default_factory=ToeSettings)
     roi_margin_along: float = 0.3  # the stripe ROI: the detected box widened along the stripe by this ...
     roi_margin_across: float = 0.15  # ... and across it by this fraction of its size, each side
+    roi_min_along_px: float = 40.0  # at least this much substrate beside the box, each side
     min_score: float = 0.5
     low_contrast_grey: float = 30.0  # median stripe contrast below this: "low_contrast"
     saturated_fraction: float = 0.25  # more stripe points than this saturated: "saturation"
@@ -192,11 +193,16 @@ def _best(dets: Sequence[DetectionLike], min_score: float) -> DetectionLike | No
 
 
 def _roi(
-    box: tuple[float, float, float, float], axis: str, along: float, across: float
+    box: tuple[float, float, float, float], axis: str, along: float, across: float, min_along_px: float = 0.0
 ) -> tuple[float, float, float, float]:
+    """The stripe ROI: the detected box widened along the stripe (substrate for the line fit on both sides,
+    at least ``min_along_px``) and a little across it."""
     x1, y1, x2, y2 = (float(v) for v in box)
     w, h = x2 - x1, y2 - y1
-    mx, my = (along * w, across * h) if axis == "columns" else (across * w, along * h)
+    if axis == "columns":
+        mx, my = max(along * w, min_along_px), across * h
+    else:
+        mx, my = across * w, max(along * h, min_along_px)
     return x1 - mx, y1 - my, x2 + mx, y2 + my
 
 
@@ -334,12 +340,9 @@ class BeadMeasurer:
             return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, score, clock, 1.0)
 
         # --- ours: the stripe inside the detected regions
-        curve_l = extract_centres(
-            left, _roi(det_l.box_px, axis_l, cfg.roi_margin_along, cfg.roi_margin_across), axis=axis_l
-        )
-        curve_r = extract_centres(
-            right, _roi(det_r.box_px, axis_r, cfg.roi_margin_along, cfg.roi_margin_across), axis=axis_r
-        )
+        margins = (cfg.roi_margin_along, cfg.roi_margin_across, cfg.roi_min_along_px)
+        curve_l = extract_centres(left, _roi(det_l.box_px, axis_l, *margins), axis=axis_l)
+        curve_r = extract_centres(right, _roi(det_r.box_px, axis_r, *margins), axis=axis_r)
         clock.lap("stripe")
         flags += self._stripe_flags(curve_l, curve_r)
         cloud = triangulate_stripes(
@@ -350,7 +353,9 @@ class BeadMeasurer:
         if len(cloud.points_mm) >= cfg.min_stripe_points:
             toe_cfg = replace(cfg.toes, blur_mm=self._blur_mm(cloud, curve_l, curve_r))
             section = safe_analyse_section(
-                cloud.points_mm, initial_keypoints_mm=kp_paper_mm, settings=toe_cfg
+                cloud.points_mm,
+                initial_keypoints_mm=kp_paper_mm,
+                settings=toe_cfg,
             )
         clock.lap("section")
         if section is None or not np.all(np.isfinite(section.keypoints_mm)):

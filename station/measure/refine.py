@@ -190,7 +190,7 @@ def _weighted_batch(
     )
     kc = np.where(has[:, None], cents, k0)
     b = w1 * k0 - w2 * c[:, None] * n + (w3 * (kc @ across))[:, None] * across[None, :]
-    out: FloatArray = np.linalg.solve(q, b[:, :, None])[:, :, 0]
+    out: FloatArray = np.asarray(np.linalg.solve(q, b[:, :, None])[:, :, 0], dtype=np.float64)
     return out
 
 

@@ -205,31 +205,36 @@ def block_centroids_px(
     finite = np.isfinite(along) & np.isfinite(across)
     s0 = np.floor(np.where(finite, along, 0.0)).astype(np.int64)
     r0 = np.round(np.where(finite, across, 0.0)).astype(np.int64)
-    inside = finite & (s0 >= 1) & (s0 + 2 <= n_along - 1) & (r0 >= 0) & (r0 <= n_across - 1)
-    if not np.any(inside):
-        return out
+    # rows clipped at the image edge would shift the offsets: such blocks are refused
+    inside = (
+        finite
+        & (s0 >= 1)
+        & (s0 + 2 <= n_along - 1)
+        & (r0 - half_height_px >= 0)
+        & (r0 + half_height_px <= n_across - 1)
+    )
     idx = np.nonzero(inside)[0]
+    if len(idx) == 0:
+        return out
     offs = np.arange(-half_height_px, half_height_px + 1)
-    rows = np.clip(r0[idx, None] + offs[None, :], 0, n_across - 1)  # k x L
-    cols = s0[idx, None] + np.arange(-1, 3)[None, :]  # k x 4
-    block = img[rows[:, :, None], cols[:, None, :]].astype(np.float64)  # k x L x 4
-    lines = np.stack([block[:, :, 0:3].mean(axis=2), block[:, :, 1:4].mean(axis=2)], axis=1)  # k x 2 x L
-    mid = lines.shape[2] // 2
-    bg = np.partition(lines, mid, axis=2)[:, :, mid : mid + 1]  # the median (odd length), without overhead
+    rows = r0[idx, None] + offs[None, :]  # k x L
+    block = img[rows[:, :, None], s0[idx, None, None] + np.arange(-1, 3)[None, None, :]].astype(np.float64)
+    mid3 = block[:, :, 1] + block[:, :, 2]
+    lines = np.stack([block[:, :, 0] + mid3, mid3 + block[:, :, 3]], axis=1) / 3.0  # k x 2 x L
+    half = lines.shape[2] // 2
+    bg = np.partition(lines, half, axis=2)[:, :, half : half + 1]  # the median (odd length)
     peak = lines.max(axis=2, keepdims=True)
-    weights = np.clip(lines - (bg + 0.3 * (peak - bg)), 0.0, None)
+    weights = np.maximum(lines - (bg + 0.3 * (peak - bg)), 0.0)
     total = weights.sum(axis=2)
-    ok = np.all((total > 0) & (peak[:, :, 0] - bg[:, :, 0] >= 1.0), axis=1)
-    centre_idx = (weights * offs[None, None, :]).sum(axis=2) / np.where(total > 0, total, 1.0)  # k x 2
+    ok = ((total > 0) & (peak[:, :, 0] - bg[:, :, 0] >= 1.0)).all(axis=1)
+    centre_idx = (weights @ offs.astype(np.float64)) / np.where(total > 0, total, 1.0)  # k x 2
     frac = along[idx] - s0[idx]
     centre = r0[idx] + (1.0 - frac) * centre_idx[:, 0] + frac * centre_idx[:, 1]
-    # rows clipped at the image edge make the offsets wrong: refuse those blocks
-    ok &= (r0[idx] - half_height_px >= 0) & (r0[idx] + half_height_px <= n_across - 1)
     good = idx[ok]
     if axis == "columns":
-        out[good] = np.column_stack([along[good], centre[ok]])
+        out[good, 0], out[good, 1] = along[good], centre[ok]
     else:
-        out[good] = np.column_stack([centre[ok], along[good]])
+        out[good, 0], out[good, 1] = centre[ok], along[good]
     return out
 
 

@@ -271,7 +271,9 @@ def analyse_section(
         # see the flank): the data cannot place the toe inside it, so the seed (the refined cascade points)
         # does, and D / B become the two ends as DESIGN.md defines them when the seed says they differ.
         s_side, h_side = s[idx], height[idx]
-        jumps = np.nonzero(np.abs(np.diff(s_side)) > gap_mm)[0]
+        under_floor = np.nonzero(h_side < 2.0 * noise)[0]
+        foot_i = int(under_floor[0]) if len(under_floor) else len(s_side) - 1
+        jumps = np.nonzero(np.abs(np.diff(s_side[: foot_i + 1])) > gap_mm)[0]  # gaps up to the foot only
         for g in jumps:  # the first gap going outward that spans the drop from flank to substrate
             h_in, h_out = float(h_side[g]), float(h_side[g + 1])
             if h_in >= lo and h_out < max(3.0 * lo, 0.5 * h_in):
@@ -324,12 +326,16 @@ def analyse_section(
     i_top = int(cand[np.argmax(d_smooth[cand])])
     half = max(3, int(0.08 * len(cand)))
     win = np.arange(max(i_top - half, 0), min(i_top + half + 1, len(s)))
-    t_top, d_top = float(t[i_top]), float(dist[i_top])
+    t_top, d_top = float(t[i_top]), float(d_smooth[i_top])
+    win = win[np.abs(s[win] - s[i_top]) <= max(0.5, 4.0 * cfg.blur_mm)]  # a sampled neighbourhood only
     if len(win) >= 5:
         qd = np.polyfit(t[win], dist[win], 2)
         if qd[0] < 0:
-            t_top = float(np.clip(-qd[1] / (2 * qd[0]), t[win].min(), t[win].max()))
-            d_top = float(np.polyval(qd, t_top))
+            t_q = float(np.clip(-qd[1] / (2 * qd[0]), t[win].min(), t[win].max()))
+            d_q = float(np.polyval(qd, t_q))
+            # the parabola may smooth the top, never invent one the data do not show
+            if d_q <= float(np.max(dist[win])) + 2.0 * noise:
+                t_top, d_top = t_q, d_q
     top = np.array([s_toe[0], r_toe[0]]) + t_top * chord + d_top * perp
     kp[A] = _to3d(origin, axis_s, axis_r, top[:1], top[1:])[0]
     section = _section(pts, s, r, height, origin, normal, axis_s, axis_r, kp, noise, plane_rms, flags)

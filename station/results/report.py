@@ -182,6 +182,20 @@ def capability(values: list[float], lo: float | None, hi: float | None) -> dict[
     }
 
 
+def volume_mm3(rows: list[dict[str, Any]]) -> float | None:
+    """Bead volume along a seam: the cross-section area integrated over s (trapezoids between measured
+    neighbours; a stretch with no bead counts zero, a stretch not measured is left out)."""
+    pts = sorted(
+        (r["s_mm"], r["area_mm2"] if r["status"] == "measured" else 0.0)
+        for r in rows
+        if r["status"] == "no_bead" or (r["status"] == "measured" and r["area_mm2"] is not None)
+    )
+    if len(pts) < 2 or all(a == 0.0 for _, a in pts):
+        return None
+    s, a = np.array(pts).T
+    return float(np.sum(0.5 * (a[1:] + a[:-1]) * np.diff(s)))
+
+
 def build_report(store: Store, run_id: int, out_dir: str | Path) -> dict[str, Any]:
     """Write report.html, sections.csv, sections.json and bead.ply into ``out_dir``; return a summary."""
     out = Path(out_dir)
@@ -206,6 +220,7 @@ def build_report(store: Store, run_id: int, out_dir: str | Path) -> dict[str, An
         for seam, rows in seams.items()
     }
     counts = {v: sum(1 for r in sections if r["verdict"] == v) for v in ("OK", "NOK", "NOT_MEASURED")}
+    volumes = {seam: volume_mm3(rows) for seam, rows in seams.items()}
     stats = {}
     for metric in ("width_mm", "height_mm", "area_mm2", "offset_mm"):
         vals = [r[metric] for r in sections if r[metric] is not None and r["bead_expected"]]
@@ -226,11 +241,12 @@ def build_report(store: Store, run_id: int, out_dir: str | Path) -> dict[str, An
         "planned": run["sections_planned"],
         "counts": counts,
         "defects": defects,
+        "volume_mm3": volumes,
         "sections_per_min": per_min,
         "timing": timing,
         "files": {k: str(v) for k, v in files.items()},
     }
-    page = _html(run, sections, defects, thumbs, plots, counts, stats, per_min)
+    page = _html(run, sections, defects, thumbs, plots, counts, stats, per_min, volumes)
     report_path = out / "report.html"
     report_path.write_text(page, encoding="utf-8")
     summary["files"]["html"] = str(report_path)
@@ -246,6 +262,7 @@ def _html(
     counts: dict[str, int],
     stats: dict[str, Any],
     per_min: float | None,
+    volumes: dict[str, float | None],
 ) -> str:
     verdict = run["verdict"] or run["state"].upper()
     colour = {"OK": "#2a9d3c", "NOK": "#d62828"}.get(run["verdict"] or "", "#e69b14")
@@ -278,6 +295,11 @@ def _html(
         f"<span class='NOT_MEASURED'>{counts['NOT_MEASURED']} not measured</span></td></tr>",
         f"<tr><th class='l'>defects</th><td class='l'>{len(defects)}</td></tr>",
     ]
+    vol = ", ".join(f"{html.escape(k)} {v:.0f} mm³" for k, v in volumes.items() if v is not None)
+    if vol:
+        parts.append(
+            f"<tr><th class='l'>bead volume</th><td class='l'>{vol} (area integrated along s)</td></tr>"
+        )
     if cause:
         parts.append(
             f"<tr><th class='l'>cause</th><td class='l'>{html.escape(str(cause.get('code')))}: "

@@ -10,6 +10,7 @@ work folder (never committed); the out folder receives the three ONNX models, ``
 
 from __future__ import annotations
 
+import hashlib
 import json
 import platform
 import sys
@@ -125,6 +126,47 @@ class ImageStore:
                 yield image, truth
 
 
+class StageCache:
+    """Trained stages kept in the work folder, keyed by everything that determines them.
+
+    A stage is reused only when its own settings and every upstream stage's key are identical, so a
+    rerun that changes only O-Net settings retrains only O-Net and still equals a run from scratch.
+    """
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+
+    @staticmethod
+    def key(stage: str, config: TrainConfig, min_size_px: float, upstream: str) -> str:
+        doc = {
+            "stage": stage,
+            "seed": config.seed,
+            "pairs": config.train_pairs,
+            "patches": config.patches[stage],
+            "epochs": config.epochs[stage],
+            "lr": config.lr,
+            "batch": config.batch_size,
+            "val": config.val_fraction,
+            "min_size_px": min_size_px,
+            "upstream": upstream,
+        }
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+    def restore(self, stage: str, key: str, models_dir: Path) -> dict[str, Any] | None:
+        onnx_path = self.folder / f"{stage}-{key}.onnx"
+        record_path = self.folder / f"{stage}-{key}.json"
+        if not (onnx_path.is_file() and record_path.is_file()):
+            return None
+        (models_dir / f"{stage}.onnx").write_bytes(onnx_path.read_bytes())
+        record: dict[str, Any] = json.loads(record_path.read_text())
+        return record
+
+    def store(self, stage: str, key: str, models_dir: Path, record: dict[str, Any]) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        (self.folder / f"{stage}-{key}.onnx").write_bytes((models_dir / f"{stage}.onnx").read_bytes())
+        (self.folder / f"{stage}-{key}.json").write_text(json.dumps(record, default=float))
+
+
 def derive_min_size_px(store: ImageStore, seeds: list[int]) -> float:
     """Smallest squared bead side in the training images x 0.8 (bounded below by the 12-px cell)."""
     sides = []
@@ -203,7 +245,15 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
         for stage in ("pnet", "rnet", "onet"):  # placeholders so mining can open the folder; overwritten
             export_onnx(build(stage), stage, models_dir / f"{stage}.onnx")
         min_size = config.min_size_px or derive_min_size_px(store, seeds)
+        cache = StageCache(config.work_dir / "cache")
+        upstream = ""
         for k, stage in enumerate(("pnet", "rnet", "onet")):
+            upstream = cache.key(stage, config, min_size, upstream)
+            record = cache.restore(stage, upstream, models_dir)
+            if record is not None:
+                progress.console.log(f"{stage}: identical stage found in the work folder cache, reused")
+                stages[stage] = {**record, "reused_from_cache": True}
+                continue
             t0 = time.perf_counter()
             cascade = None
             if stage != "pnet":
@@ -260,8 +310,11 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
                 "train": len(train),
                 "val": len(val),
                 "epochs": fc.epochs,
+                "train_s": round(timings[f"{stage}_train_s"], 1),
+                "samples_s": round(timings[f"{stage}_samples_s"], 1),
                 "history": [asdict(h) for h in result.history],
             }
+            cache.store(stage, upstream, models_dir, stages[stage])
         settings = {"min_size_px": min_size, "thresholds": list(config.thresholds), "factor": 0.709}
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

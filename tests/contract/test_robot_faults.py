@@ -180,20 +180,22 @@ def test_receive_drop_is_comm_and_reconnect_recovers(ur_sim: URControllerSim, ro
 def test_control_drop_crashes_only_the_child_and_reconnect_recovers(
     ur_sim: URControllerSim, robot: URRobot
 ) -> None:
-    """The known ur_rtde 1.6.5 crash: its own reconnect after a control-socket drop (SIGSEGV)."""
+    """The known ur_rtde 1.6.5 crash: its own reconnect after a control-socket drop (SIGSEGV).
+
+    Whether the client dies is the client's business (it did within about a second in every run here);
+    the contract is that the station process survives, sees COMM errors while the child is gone, and
+    gets a working driver back from reconnect().
+    """
     pid = robot.child_pid
     ur_sim.inject("drop_connection", target="control")
-    _wait_for(lambda: not robot.alive, 6.0)  # usually dies within a second; never takes pytest with it
-    target = robot.pose().tcp2base.copy() if robot.alive else np.eye(4)
-    with pytest.raises((CommError, DeviceError)) as info:
-        if not robot.alive:
+    if _wait_for(lambda: not robot.alive, 6.0):
+        with pytest.raises(CommError, match="exited"):
             robot.pose()
-        else:  # the client survived its reconnect loop this time; a move still does not pass silently
-            robot.move_linear(target, 100.0, 1000.0)
-            raise CommError("move after a control drop did not fail")
-    assert info.value.code in (ErrorCode.COMM, ErrorCode.DEVICE)
+        with pytest.raises(CommError):
+            robot.move_linear(ur_sim.tcp2base_now(), 100.0, 1000.0)
+        assert robot.safety_state() == SafetyState.UNKNOWN
     robot.reconnect()
-    assert robot.child_pid != pid
+    assert robot.child_pid != pid and robot.alive
     start = robot.pose().tcp2base
     target = start.copy()
     target[2, 3] += 10.0

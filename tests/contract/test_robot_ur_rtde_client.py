@@ -39,12 +39,12 @@ out("connect", receive=r.isConnected(), control=c.isConnected(), running=c.isPro
 start = r.getActualTCPPose()
 target = list(start); target[2] += 0.05; target[0] -= 0.03
 ok = c.moveL(target, 0.25, 1.2)
-time.sleep(0.05)
+time.sleep(0.2)
 out("moveL", ok=ok, target=target, pose=r.getActualTCPPose())
 
 q0 = r.getActualQ(); q1 = list(q0); q1[0] += 0.3
 ok = c.moveJ(q1, 1.5, 6.0)
-time.sleep(0.05)
+time.sleep(0.2)
 out("moveJ", ok=ok, target=q1, q=r.getActualQ())
 
 p0 = r.getActualTCPPose(); far = list(p0); far[0] += 0.2
@@ -60,14 +60,14 @@ out("async_stop", ok=ok, progress_running=progress, progress_after=c.getAsyncOpe
 
 flange = r.getActualTCPPose()
 ok = c.setTcp([0, 0, 0.15, 0, 0, 0])
-time.sleep(0.05)
+time.sleep(0.2)
 out("setTcp", ok=ok, offset=c.getTCPOffset(), flange=flange, tcp=r.getActualTCPPose(),
     fk=c.getForwardKinematics(), ik=c.getInverseKinematics(r.getActualTCPPose()), q=r.getActualQ())
 c.setTcp([0, 0, 0, 0, 0, 0])
 
-io.setStandardDigitalOut(3, True); time.sleep(0.05); bits_on = r.getActualDigitalOutputBits()
-io.setStandardDigitalOut(3, False); time.sleep(0.05); bits_off = r.getActualDigitalOutputBits()
-io.setSpeedSlider(0.5); time.sleep(0.05); fraction = r.getTargetSpeedFraction(); io.setSpeedSlider(1.0)
+io.setStandardDigitalOut(3, True); time.sleep(0.2); bits_on = r.getActualDigitalOutputBits()
+io.setStandardDigitalOut(3, False); time.sleep(0.2); bits_off = r.getActualDigitalOutputBits()
+io.setSpeedSlider(0.5); time.sleep(0.2); fraction = r.getTargetSpeedFraction(); io.setSpeedSlider(1.0)
 out("io", bits_on=bits_on, bits_off=bits_off, fraction=fraction)
 
 c.disconnect()
@@ -79,7 +79,7 @@ out("reconnect", reconnect=ok_re, moveJ=ok)
 p = r.getActualTCPPose(); tgt = list(p); tgt[1] += 0.15
 timer = threading.Timer(0.4, inject, args=({"inject": "protective_stop"},)); timer.start()
 ok = c.moveL(tgt, 0.1, 0.5)
-time.sleep(0.05)
+time.sleep(0.2)
 out("pstop", moveL=ok, protective=r.isProtectiveStopped(), safety_mode=r.getSafetyMode())
 d = dashboard_client.DashboardClient(host); d.connect()
 d.unlockProtectiveStop()
@@ -187,7 +187,7 @@ def test_cb3_version_streams_at_125_hz() -> None:
 
 
 PATH_AND_QUERIES = r"""
-import sys, json, os
+import sys, json, os, time
 import rtde_control, rtde_receive
 h = sys.argv[1]
 r = rtde_receive.RTDEReceiveInterface(h, 125.0)
@@ -196,8 +196,10 @@ p = r.getActualTCPPose()
 w1 = list(p); w1[0] += 0.05
 w2 = list(w1); w2[1] += 0.05
 ok = c.moveL([w1 + [0.25, 1.2, 0.0], w2 + [0.25, 1.2, 0.0]])
+time.sleep(0.2)  # the receive stream is a separate connection: let it catch up
 print(json.dumps({"ok": ok, "pose": r.getActualTCPPose(), "w2": w2}), flush=True)
 c.setPayload(1.5, [0, 0, 0.05])
+time.sleep(0.2)
 print(json.dumps({"payload": r.getPayload(), "steady": c.isSteady(),
                   "pose_trans": c.poseTrans(p, [0, 0, 0.1, 0, 0, 0]), "p": p}), flush=True)
 os._exit(0)
@@ -216,3 +218,41 @@ def test_path_move_payload_and_script_queries() -> None:
         assert queries["payload"] == pytest.approx(1.5) and queries["steady"] is True
         # tool pointing down: 0.1 m along tool z is 0.1 m down in base
         assert queries["pose_trans"][2] == pytest.approx(queries["p"][2] - 0.1, abs=1e-9)
+
+
+CONSTRUCT_ONLY = r"""
+import sys, os
+import rtde_control, rtde_receive, rtde_io
+h = sys.argv[1]
+c = rtde_control.RTDEControlInterface(h)
+r = rtde_receive.RTDEReceiveInterface(h)
+io = rtde_io.RTDEIOInterface(h)
+os._exit(0)
+"""
+
+
+def _regs(kind: str, first: int, last: int) -> list[str]:
+    return [f"input_{kind}_register_{i}" for i in range(first, last + 1)]
+
+
+def test_the_pinned_client_sets_up_exactly_the_recipes_of_the_protocol_notes() -> None:
+    """Fails when a different ur_rtde wheel changes the O / I sequence the simulator was built for."""
+    with running_sim() as sim:
+        rc, _ = run_client_script(CONSTRUCT_ONLY, sim.config.host, 60.0)
+        assert rc == 0
+        by_conn: dict[int, list[tuple[str, list[str]]]] = {}
+        for conn, request, names in sim.setup_log:
+            by_conn.setdefault(conn, []).append((request, names))
+    control, receive, io = by_conn[1], by_conn[2], by_conn[3]
+    out = control[0]
+    assert out[0] == "O" and len(out[1]) == 13 and out[1][0] == "timestamp"
+    assert out[1][4:7] == ["output_int_register_0", "output_int_register_1", "output_int_register_2"]
+    inputs = [names for request, names in control[1:] if request == "I"]
+    assert len(inputs) == 23
+    assert inputs[0] == ["input_int_register_0", *_regs("double", 0, 7), "input_int_register_1"]
+    assert inputs[3] == ["input_int_register_0"]
+    assert inputs[18] == ["input_int_register_0", "input_double_register_0", "input_int_register_1"]
+    assert inputs[22] == ["input_int_register_0", "external_force_torque"]
+    assert receive[0][0] == "O" and len(receive[0][1]) == 58 and len(receive) == 1
+    assert [request for request, _ in io] == ["I"] * 16
+    assert io[1][1] == ["input_int_register_23", "standard_digital_output_mask", "standard_digital_output"]

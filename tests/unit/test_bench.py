@@ -64,8 +64,8 @@ def test_bench_refuses_unknown_names_and_a_missing_estimate() -> None:
         run_accuracy(1, 0, methods=("nope",))
     with pytest.raises(ConfigError, match="glue"):
         run_accuracy(1, 0, glues=("green",))
-    with pytest.raises(ConfigError, match="--stereo"):
-        run_accuracy(1, 0, calibration="estimated")
+    with pytest.raises(ConfigError, match="calibration"):
+        run_accuracy(1, 0, calibration="guessed")
 
 
 def test_cli_verb_has_help(capsys: pytest.CaptureFixture[str]) -> None:

@@ -200,15 +200,15 @@ def test_write_dataset_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
     out = write_dataset(tmp_path / "ds", 2, 9, config=SectionConfig())
     names = sorted(f.name for f in out.iterdir())
     assert names == [
-        "000000.json",
-        "000000_left.png",
-        "000000_right.png",
-        "000001.json",
-        "000001_left.png",
-        "000001_right.png",
+        "0000.json",
+        "0000_L.png",
+        "0000_R.png",
+        "0001.json",
+        "0001_L.png",
+        "0001_R.png",
         "stereo.yaml",
     ]
     st = load_stereo(out / "stereo.yaml")
     assert st.rig.baseline_mm == pytest.approx(default_rig().stereo_rig.baseline_mm, abs=1e-9)
-    truth = json.loads((out / "000001.json").read_text())
+    truth = json.loads((out / "0001.json").read_text())
     assert tuple(truth) == TRUTH_KEYS

@@ -124,7 +124,7 @@ def test_cli_render_writes_a_reproducible_dataset(tmp_path, capsys) -> None:  # 
         main(["render", "--out", str(tmp_path / "a"), "--count", "1", "--seed", "4", "--glue", "black"]) == 0
     )
     assert main(["render", "--out", str(tmp_path / "b"), "--n", "1", "--seed", "4", "--glue", "black"]) == 0
-    for name in ("000000_left.png", "000000_right.png", "000000.json", "stereo.yaml"):
+    for name in ("0000_L.png", "0000_R.png", "0000.json", "stereo.yaml"):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
     assert '"count": 1' in capsys.readouterr().out
     assert (

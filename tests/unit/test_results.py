@@ -83,3 +83,15 @@ def test_safety_latch_needs_an_acknowledge(tmp_path: Path) -> None:
     assert store.active_latch()["message"] == "emergency stop"  # type: ignore[index]
     assert store.acknowledge("reset e-stop") == 1
     assert store.active_latch() is None
+
+
+def test_volume_integrates_area_along_the_seam() -> None:
+    from station.results.report import volume_mm3
+
+    rows = [
+        {"s_mm": 0.0, "status": "measured", "area_mm2": 10.0},
+        {"s_mm": 10.0, "status": "measured", "area_mm2": 20.0},
+        {"s_mm": 20.0, "status": "no_bead", "area_mm2": None},
+        {"s_mm": 30.0, "status": "not_measured", "area_mm2": None},
+    ]
+    assert volume_mm3(rows) == pytest.approx(150.0 + 100.0)

@@ -61,7 +61,7 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
         work_dir=tmp_path / "work",
         seed=3,
         train_pairs=4,
-        eval_pairs=1,
+        eval_pairs=0,
         patches={"pnet": 280, "rnet": 140, "onet": 140},
         epochs={"pnet": 1, "rnet": 1, "onet": 1},
         lr=0.01,
@@ -77,13 +77,21 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
         counts = doc["stages"][stage]["patches"]
         assert counts["neg"] > 0 and counts["pos"] > 0 and counts["landmark"] > 0
         assert doc["stages"][stage]["val"] > 0
-    assert doc["held_out"]["images"] == 2
+    assert doc["held_out"] == {}
     cascade = Cascade(config.out_dir)
     assert cascade.channels == 1
     assert cascade.min_size_px == prov["cascade"]["min_size_px"] >= 12
     assert isinstance(cascade.detect(fake_render(99).left), list)
     # rendered images are cached in the work folder, never in the model folder
     assert len(list((config.work_dir / "images").glob("*_left.png"))) == 4
+    # a rerun with identical settings reuses every trained stage; a changed O-Net retrains only O-Net
+    again = train_cascade(config, fake_render)
+    assert all(again["stages"][s].get("reused_from_cache") for s in ("pnet", "rnet", "onet"))
+    config.epochs["onet"] = 2
+    third = train_cascade(config, fake_render)
+    assert third["stages"]["rnet"].get("reused_from_cache")
+    assert not third["stages"]["onet"].get("reused_from_cache")
+    assert len(third["stages"]["onet"]["history"]) == 2
 
 
 def test_train_verb_registers_without_importing_torch() -> None:

@@ -12,7 +12,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from simulators.ur_controller import URControllerSim
+from simulators.ur_controller import URControllerSim, free_loopback_host
 from simulators.ur_controller import rtde_codec as rc
 from tests.contract.ur_fixtures import PROJECT_ROOT, running_sim
 
@@ -149,30 +149,29 @@ def test_tcp_pose_at_interpolates_the_cycle_history(sim: URControllerSim) -> Non
         sim.tcp_pose_at(time.monotonic() + 10.0)
 
 
-def test_cli_prints_ready_and_stops_on_sigterm() -> None:
-    with running_sim() as probe:
-        host = probe.config.host
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "simulators.ur_controller",
-            "--host",
-            host,
-            "--model",
-            "ur10e",
-            "--control-port",
-            "0",
-        ],
+def _start_cli(host: str) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "simulators.ur_controller", "--host", host, "--model", "ur10e"]
+    return subprocess.Popen(
+        [*cmd, "--control-port", "0"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         cwd=str(PROJECT_ROOT),
     )
-    try:
-        assert proc.stdout is not None
+
+
+def test_cli_prints_ready_and_stops_on_sigterm() -> None:
+    for _attempt in range(3):  # a parallel test may take the probed address first: exit 3, try another
+        host = free_loopback_host()
+        proc = _start_cli(host)
+        assert proc.stdout is not None and proc.stderr is not None
         line = proc.stdout.readline()
-        assert "ready" in line and "ur10e" in line
+        if line or proc.wait(timeout=10.0) != 3:
+            break
+    try:
+        assert "ready" in line and "ur10e" in line, (
+            proc.stderr.read() if proc.stderr and proc.poll() is not None else line
+        )
         assert _dashboard(host, ["get robot model"])[1] == "UR10"
         proc.terminate()
         assert proc.wait(timeout=10.0) == 0

@@ -1,0 +1,113 @@
+"""The section geometry in the laser plane (toes.py): toes, apex, gaps, no bead, degenerate input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from station.measure.bead import A, B, C, D, E, bead_height_mm, bead_width_mm
+from station.measure.toes import ToeSettings, analyse_section, safe_analyse_section
+
+# A section frame placed 200 mm in front of the camera: x across the bead, z up towards the camera.
+ROT = Rotation.from_rotvec([2.6, 0.3, -0.2]).as_matrix()
+ORIGIN = np.array([3.0, -2.0, 205.0])
+
+
+def to_cam(x: np.ndarray, z: np.ndarray) -> np.ndarray:
+    local = np.column_stack([x, np.zeros_like(x), z])
+    pts = local @ ROT.T + ORIGIN
+    # "up" must point towards the camera at the origin
+    return (
+        pts if float((ROT @ [0, 0, 1.0]) @ -ORIGIN) > 0 else local @ (ROT @ np.diag([1, -1, -1])).T + ORIGIN
+    )
+
+
+def profile(width: float = 6.0, height: float = 1.5, step: float = 0.02, noise: float = 0.0, seed: int = 0):  # type: ignore[no-untyped-def]
+    x = np.arange(-8.0, 8.0, step)
+    z = np.where(np.abs(x) < width / 2, height * (1 - (2 * x / width) ** 2), 0.0)
+    z = z + np.random.default_rng(seed).normal(0.0, noise, z.shape)
+    return x, z
+
+
+def truth_keypoints(width: float = 6.0, height: float = 1.5) -> np.ndarray:
+    x = np.array([0.0, -width / 2, width / 2, -width / 2, width / 2])
+    z = np.array([height, 0.0, 0.0, 0.0, 0.0])
+    return to_cam(x, z)
+
+
+SHARP = ToeSettings(blur_mm=0.01)
+
+
+def test_toes_and_apex_of_a_clean_parabolic_cap() -> None:
+    x, z = profile()
+    sec = analyse_section(to_cam(x, z), initial_keypoints_mm=truth_keypoints(), settings=SHARP)
+    assert sec is not None and not sec.flags
+    kp = sec.keypoints_mm
+    assert bead_width_mm(kp) == pytest.approx(6.0, abs=0.02)
+    assert bead_height_mm(kp) == pytest.approx(1.5, abs=0.005)
+    assert np.linalg.norm(kp[A] - truth_keypoints()[A]) < 0.05
+    np.testing.assert_allclose(kp[B], kp[D])
+    np.testing.assert_allclose(kp[C], kp[E])
+
+
+def test_noise_and_no_seed_still_find_the_section() -> None:
+    x, z = profile(noise=0.005, seed=3)
+    sec = analyse_section(to_cam(x, z), settings=ToeSettings(blur_mm=0.05))
+    assert sec is not None
+    assert bead_width_mm(sec.keypoints_mm) == pytest.approx(6.0, abs=0.1)
+    assert bead_height_mm(sec.keypoints_mm) == pytest.approx(1.5, abs=0.02)
+
+
+def test_the_seed_orients_d_before_e() -> None:
+    x, z = profile(width=5.0)
+    seed = truth_keypoints(width=5.0)[[0, 2, 1, 4, 3]]  # left and right swapped
+    sec = analyse_section(to_cam(x, z), initial_keypoints_mm=seed, settings=SHARP)
+    assert sec is not None
+    assert np.linalg.norm(sec.keypoints_mm[D] - seed[D]) < 0.05  # D follows the seed's D
+
+
+def test_a_gap_at_a_toe_takes_the_seed_and_keeps_b_apart_from_d() -> None:
+    x, z = profile()
+    keep = ~((x > -3.4) & (x < -2.5))  # no stripe from the substrate up the left flank (a laser shadow)
+    seed = truth_keypoints()
+    seed[B] = to_cam(np.array([-2.55]), np.array([1.5 * (1 - (2 * 2.55 / 6) ** 2)]))[0]
+    seed[D] = to_cam(np.array([-3.35]), np.array([0.0]))[0]
+    sec = analyse_section(to_cam(x[keep], z[keep]), initial_keypoints_mm=seed, settings=SHARP)
+    assert sec is not None
+    assert "left_stripe_gap" in sec.flags
+    assert np.linalg.norm(sec.keypoints_mm[D] - seed[D]) < 0.02
+    assert np.linalg.norm(sec.keypoints_mm[B] - seed[B]) < 0.02
+    assert "right_stripe_gap" not in sec.flags
+
+
+def test_points_under_the_substrate_are_dropped() -> None:
+    x, z = profile()
+    z = z.copy()
+    z[(x > 4.0) & (x < 4.2)] = -0.5  # a mismatch cluster under the part
+    sec = analyse_section(to_cam(x, z), initial_keypoints_mm=truth_keypoints(), settings=SHARP)
+    assert sec is not None
+    assert bead_width_mm(sec.keypoints_mm) == pytest.approx(6.0, abs=0.03)
+
+
+def test_a_flat_stripe_is_no_bead_and_an_unseen_zone_says_so() -> None:
+    x = np.arange(-8.0, 8.0, 0.02)
+    flat = analyse_section(
+        to_cam(x, np.zeros_like(x)), initial_keypoints_mm=truth_keypoints(), settings=SHARP
+    )
+    assert flat is not None and "no_bead_in_profile" in flat.flags
+    assert np.all(np.isnan(flat.keypoints_mm))
+    outside = np.abs(x) > 3.5  # the bead zone has no stripe at all (black glue)
+    unseen = analyse_section(
+        to_cam(x[outside], np.zeros(int(outside.sum()))),
+        initial_keypoints_mm=truth_keypoints(),
+        settings=SHARP,
+    )
+    assert unseen is not None and "bead_zone_unseen" in unseen.flags
+
+
+def test_too_few_or_degenerate_points_give_no_section() -> None:
+    assert analyse_section(np.zeros((5, 3))) is None
+    same = np.tile([[1.0, 2.0, 200.0]], (40, 1))
+    assert safe_analyse_section(same) is None or np.all(np.isnan(safe_analyse_section(same).keypoints_mm))  # type: ignore[union-attr]
+    assert safe_analyse_section(np.full((40, 3), np.nan)) is None

@@ -1,0 +1,70 @@
+"""Detection figures: recall/precision at IoU 0.5 and key-point error per point, on a rendered-layout folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, cast
+
+import cv2
+import numpy as np
+import pytest
+
+from station.errors import InputError
+from station.measure.mtcnn import Cascade, Detection
+from station.train.evaluate import evaluate_cascade, iter_dataset
+from station.train.samples import Truth
+
+KP = np.array([[50.0, 20.0], [30.0, 25.0], [70.0, 26.0], [28.0, 27.0], [72.0, 28.0]])
+
+
+class _Scripted:
+    """Returns the scripted detections in order, one list per image."""
+
+    def __init__(self, answers: list[list[Detection]]) -> None:
+        self.answers = answers
+
+    def detect(self, image: np.ndarray) -> list[Detection]:
+        return self.answers.pop(0)
+
+
+def test_recall_precision_and_per_point_errors() -> None:
+    truth = Truth(np.array([28.0, 20.0, 72.0, 28.0]), KP)
+    good = Detection((28.0, 20.0, 72.0, 29.0), 0.99, KP + [[1.0, 0.0], [0, 2], [0, 0], [3, 4], [0, 0]])
+    wrong_place = Detection((200.0, 200.0, 240.0, 210.0), 0.95, KP)
+    cascade = _Scripted([[wrong_place, good], [], [wrong_place]])
+    image = np.zeros((64, 100), np.uint8)
+    items = [("a", image, truth), ("b", image, truth), ("c", image, Truth(None, None))]
+    doc = evaluate_cascade(cast(Cascade, cascade), items)
+    assert doc["beads"] == 2 and doc["images"] == 3
+    assert doc["recall"] == pytest.approx(0.5)
+    assert doc["detections"] == 3 and doc["false_detections"] == 2
+    assert doc["precision"] == pytest.approx(1 / 3)
+    assert doc["missed"] == ["b"]
+    errs = doc["keypoint_error_px"]
+    assert errs["A"]["median_px"] == pytest.approx(1.0)
+    assert errs["B"]["median_px"] == pytest.approx(2.0)
+    assert errs["D"]["max_px"] == pytest.approx(5.0)
+    assert errs["C"]["p95_px"] == 0.0
+
+
+def test_iter_dataset_reads_both_sides_in_the_renderer_layout(tmp_path: Path) -> None:
+    doc: dict[str, Any] = {
+        "bead_present": True,
+        "bbox_left_px": [1, 2, 3, 4],
+        "bbox_right_px": [5, 6, 7, 8],
+        "keypoints_left_px": KP.tolist(),
+        "keypoints_right_px": (KP + 1).tolist(),
+    }
+    (tmp_path / "000000.json").write_text(json.dumps(doc))
+    for side in ("left", "right"):
+        cv2.imwrite(str(tmp_path / f"000000_{side}.png"), np.full((8, 9), 7, np.uint8))
+    items = list(iter_dataset(tmp_path))
+    assert [name for name, _, _ in items] == ["000000_left", "000000_right"]
+    assert items[1][1].shape == (8, 9)
+    right = items[1][2]
+    assert right.keypoints_px is not None and right.box_px is not None
+    np.testing.assert_allclose(right.keypoints_px, KP + 1)
+    np.testing.assert_allclose(right.box_px, [5, 6, 7, 8])
+    with pytest.raises(InputError):
+        list(iter_dataset(tmp_path / "missing"))
