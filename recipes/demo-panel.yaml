@@ -19,7 +19,7 @@ capture:
   strobe_us: 800
   fetch: deferred        # move on right after the exposure; the frames are fetched while the arm moves
 measure:
-  min_confidence: 0.3
+  min_confidence: 0.05
   max_capture_attempts: 2
   frame_timeout_s: 3.0
 beads:

@@ -10,7 +10,7 @@ part:
   part2base: [-480.0, -150.0, 0.0, 0.0, 0.0, 1.5707963267948966]
 motion: {speed_mm_s: 200, accel_mm_s2: 1200, approach_mm: 20, retract_mm: 20, settle_s: 0.02}
 capture: {laser_power_pct: 80, pulse_width_us: 500, strobe_us: 800, fetch: at_waypoint}
-measure: {min_confidence: 0.3, max_capture_attempts: 2, frame_timeout_s: 5.0}
+measure: {min_confidence: 0.05, max_capture_attempts: 2, frame_timeout_s: 5.0}
 beads:
   pu-8x3:
     nominal: {width_mm: 8.0, height_mm: 3.0}

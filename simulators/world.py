@@ -12,6 +12,7 @@ Units are millimetres and radians throughout.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -330,6 +331,21 @@ def _window(s: FloatArray, lo: float, hi: float, taper: float) -> FloatArray:
     return out
 
 
+@functools.lru_cache(maxsize=256)
+def _variation_arrays(
+    width_terms: tuple[tuple[float, float, float], ...], height_terms: tuple[tuple[float, float, float], ...]
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The sine terms of a bead as arrays (cached per bead outside the instance, so ``Bead.__dict__`` holds
+    only its fields)."""
+    terms = [(a, wl, ph, 0) for a, wl, ph in width_terms] + [(a, wl, ph, 1) for a, wl, ph in height_terms]
+    rate = np.array([2 * np.pi / wl for _, wl, _, _ in terms])
+    phase = np.array([ph for _, _, ph, _ in terms])
+    amps = np.zeros((len(terms), 2))
+    for i, (a, _, _, which) in enumerate(terms):
+        amps[i, which] = a
+    return rate, phase, amps
+
+
 @dataclass(frozen=True)
 class Bead:
     """A glue bead along the seam: family, nominal width/height, smooth variation, defects, optics kind."""
@@ -353,6 +369,11 @@ class Bead:
         if self.family not in PROFILE_FAMILIES:
             raise ValueError(f"family must be one of {PROFILE_FAMILIES}, got {self.family!r}")
 
+    @property
+    def _variation_terms(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Wavenumbers (rad/mm), phases and amplitudes (T x 2: width, height) of all variation terms."""
+        return _variation_arrays(self.width_variation, self.height_variation)
+
     def _variation(self, s: FloatArray, terms: tuple[tuple[float, float, float], ...]) -> FloatArray:
         out = np.ones_like(s)
         for amp, wavelength, phase in terms:
@@ -366,8 +387,19 @@ class Bead:
     def profile_at(self, s: ArrayLike, seam_length_mm: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Width (mm), height (mm) and lateral offset (mm) of the bead at arclength ``s``."""
         sa = np.asarray(s, dtype=np.float64)
-        w = self.width_mm * self._variation(sa, self.width_variation)
-        h = self.height_mm * self._variation(sa, self.height_variation)
+        rate, phase, amps = self._variation_terms
+        if len(rate):
+            # all sine terms of width and height at once: [amp_w, amp_h]^T . sin(k s + phase), terms first
+            # (rows of s contiguous, which keeps np.sin on its fast path)
+            arg = np.multiply.outer(rate, sa)
+            arg += phase.reshape((-1,) + (1,) * sa.ndim)
+            np.sin(arg, out=arg)
+            var = np.tensordot(amps.T, arg, axes=1)
+            w = self.width_mm * (1.0 + var[0])
+            h = self.height_mm * (1.0 + var[1])
+        else:
+            w = np.full(sa.shape, self.width_mm)
+            h = np.full(sa.shape, self.height_mm)
         off = np.full(sa.shape, self.lateral_offset_mm)
         if sa.size == 0:
             return w, h, off
@@ -399,13 +431,16 @@ class Bead:
 
     def max_height_mm(self) -> float:
         amp = 1.0 + sum(abs(a) for a, _, _ in self.height_variation)
-        blob = 1.0 + max([d.magnitude for d in self.defects if d.kind == "blob"], default=0.0)
-        return self.height_mm * amp * blob
+        return self.height_mm * amp * self._blob_factor()
+
+    def _blob_factor(self) -> float:
+        """Upper bound of the blob defects' growth factor (overlapping blobs multiply)."""
+        return math.prod(1.0 + abs(d.magnitude) for d in self.defects if d.kind == "blob")
 
     def max_reach_mm(self) -> float:
         """Upper bound of the lateral distance from the seam at which the bead can have material."""
         amp = 1.0 + sum(abs(a) for a, _, _ in self.width_variation)
-        blob = 1.0 + max([d.magnitude for d in self.defects if d.kind == "blob"], default=0.0)
+        blob = self._blob_factor()
         shift = abs(self.lateral_offset_mm) + sum(
             abs(d.magnitude) for d in self.defects if d.kind == "offset"
         )
@@ -429,7 +464,7 @@ class Bead:
         if sa.size < 64:
             return self.profile_at(sa, seam_length_mm)
         lo, hi = float(sa.min()), float(sa.max())
-        nodes = np.linspace(lo, hi, max(int(math.ceil((hi - lo) / step_mm)) + 1, 2))
+        nodes = np.linspace(lo, hi, max(math.ceil((hi - lo) / step_mm) + 1, 2))
         w, h, off = self.profile_at(nodes, seam_length_mm)
         return np.interp(sa, nodes, w), np.interp(sa, nodes, h), np.interp(sa, nodes, off)
 
@@ -834,7 +869,7 @@ def random_part(
             defects.append(Defect("blob", s, float(rng.uniform(4.0, 15.0)), float(rng.uniform(0.2, 0.6))))
         else:
             defects.append(Defect("offset", s, float(rng.uniform(10.0, 40.0)), float(rng.normal(0.0, 2.0))))
-    bead = Bead(**{**bead.__dict__, "defects": tuple(defects)})
+    bead = dataclasses.replace(bead, defects=tuple(defects))
     return Part(substrate, seam, bead, np.eye(4) if part2base is None else np.asarray(part2base))
 
 

@@ -88,6 +88,10 @@ class MeasureParams(_Model):
     min_confidence: Annotated[float, Field(ge=0, le=1)] = 0.5
     max_capture_attempts: Annotated[int, Field(ge=1, le=5)] = 2
     frame_timeout_s: PositiveFloat = 2.0
+    revisit_not_measured: bool = Field(
+        default=True,
+        description="visit sections left not measured (no frames, low confidence) once more at the end",
+    )
 
 
 class Capture(_Model):

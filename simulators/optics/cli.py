@@ -95,8 +95,11 @@ def _write_config(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    import cv2
+
     from simulators.optics.dataset import render_random_section
 
+    cv2.setNumThreads(args.threads)  # one core by default (also set OMP_NUM_THREADS=1 for numpy)
     render_random_section(args.seed)  # warm the caches (rays, fixed-pattern noise)
     wall, cpu = [], []
     for i in range(args.count):
@@ -111,6 +114,8 @@ def _bench(args: argparse.Namespace) -> int:
         "wall_ms_median": round(1000 * wall[len(wall) // 2], 1),
         "cpu_ms_median": round(1000 * cpu[len(cpu) // 2], 1),
         "wall_ms_max": round(1000 * wall[-1], 1),
+        "cpu_ms_min": round(1000 * cpu[0], 1),
+        "opencv_threads": args.threads,
     }
     print(json.dumps(doc))
     return 0
@@ -178,6 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="time the renderer (ms per pair, one process)")
     b.add_argument("--count", type=int, default=10)
     b.add_argument("--seed", type=int, default=1000)
+    b.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1: one core)")
     b.set_defaults(handler=_bench)
     return parser
 

@@ -8,11 +8,12 @@ The same seed gives the same images and truth.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Iterator
 from typing import Any
 
 import cv2
@@ -22,7 +23,7 @@ from numpy.typing import NDArray
 from simulators.optics.effects import Effects
 from simulators.optics.render import RenderedPair, render_pair_at
 from simulators.optics.rig import Rig, RigSpec, build_rig, default_rig
-from simulators.world import GLUE_KINDS, Bead, Defect, Part, World, random_part
+from simulators.world import GLUE_KINDS, Defect, Part, World, random_part
 from station.calibration.files import save_stereo
 from station.errors import InputError
 from station.geometry import FloatArray, compose, invert, make_transform
@@ -83,10 +84,10 @@ def _choose_section(rng: np.random.Generator, part: Part, want_bead: bool) -> tu
             break
     if want_bead:
         # strip the gaps, the seam is too short to avoid them
-        bead = Bead(**{**bead.__dict__, "defects": tuple(d for d in bead.defects if d.kind != "gap")})
+        bead = dataclasses.replace(bead, defects=tuple(d for d in bead.defects if d.kind != "gap"))
         return Part(part.substrate, part.seam, bead, part.part2base, part.name), s
     gap = Defect("gap", s, float(rng.uniform(14.0, 30.0)))
-    bead = Bead(**{**bead.__dict__, "defects": (*bead.defects, gap)})
+    bead = dataclasses.replace(bead, defects=(*bead.defects, gap))
     return Part(part.substrate, part.seam, bead, part.part2base, part.name), s
 
 

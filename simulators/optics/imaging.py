@@ -225,8 +225,8 @@ def splat(shape: tuple[int, int], px: FloatArray, energy: FloatArray, sigma_px: 
             continue
         bw, bh = x1 - x0 + 1, y1 - y0 + 1
         # Wide spots (defocus, subsurface, ghosts) are splatted and blurred on a grid k times coarser and
-        # enlarged bilinearly: same centroid, energy and variance (the two bilinear steps add about k^2 / 4 px^2,
-        # taken out of the blur), at a fraction of the cost of a wide blur over a wide box.
+        # enlarged bilinearly: same centroid, energy and variance (the two bilinear steps add about
+        # k^2 / 4 px^2, taken out of the blur), at a fraction of the cost of a wide blur over a wide box.
         k = 1 if s < 4.0 else (2 if s < 8.0 else 4)
         bwl, bhl = (bw, bh) if k == 1 else ((bw + k - 1) // k + 1, (bh + k - 1) // k + 1)
         lx = (p[:, 0] - x0 + 0.5) / k - 0.5

@@ -27,11 +27,11 @@ from simulators.optics.imaging import (
     as_f32,
     full_rays,
     grid_rays,
+    pixel_gain,
     roi_of,
     sample_texture,
     sensor_to_dn,
     speckle,
-    pixel_gain,
     splat,
     substrate_texture,
 )
@@ -501,9 +501,7 @@ def _glue_layer(
     return cover.reshape(shape), value.reshape(shape)
 
 
-def _remap_grids(
-    grids: tuple[FloatArray, ...], shape: tuple[int, int], mx: F32, my: F32
-) -> list[F32]:
+def _remap_grids(grids: tuple[FloatArray, ...], shape: tuple[int, int], mx: F32, my: F32) -> list[F32]:
     """Bilinear interpolation of several flat grids (``shape``) at the maps, four channels per remap.
 
     Returns channel views of the remapped images (strided; numpy and remap read them as they are).
@@ -512,7 +510,9 @@ def _remap_grids(
     for k in range(0, len(grids), 4):
         chunk = grids[k : k + 4]
         if len(chunk) == 1:
-            out.append(as_f32(cv2.remap(chunk[0].reshape(shape).astype(np.float32), mx, my, cv2.INTER_LINEAR)))
+            out.append(
+                as_f32(cv2.remap(chunk[0].reshape(shape).astype(np.float32), mx, my, cv2.INTER_LINEAR))
+            )
             continue
         stack = np.zeros((*shape, 4), np.float32)  # 4 channels remap faster than 2 or 3
         for c, g in enumerate(chunk):
@@ -604,18 +604,18 @@ def _ambient_electrons(
     def up_many(*grids: FloatArray) -> list[F32]:
         return _remap_grids(grids, (gh, gw), mx, my)
 
-    part = None
+    main: Part | None = None
     pi = -1
     q = pts
     if world.parts and np.any(part_obj >= 0):
         counts = np.bincount(part_obj[part_obj >= 0], minlength=len(world.parts))
         pi = int(np.argmax(counts))
-        part = world.parts[pi]
-        this2part = compose(invert(part.part2base), this2base)
+        main = world.parts[pi]
+        this2part = compose(invert(main.part2base), this2base)
         q = transform_points(this2part, pts)
-    if part is not None and effects.texture:
+    if main is not None and effects.texture:
         tex = substrate_texture(
-            part.substrate.texture_seed, part.substrate.texture_contrast, part.substrate.brushed
+            main.substrate.texture_seed, main.substrate.texture_contrast, main.substrate.brushed
         )
         n_tex = tex.shape[0]
         # texel coordinates (linear in the pixel, so interpolated from the grid), wrapped into [0, n) per
@@ -638,17 +638,17 @@ def _ambient_electrons(
         (field_half,) = up_many(field)
     else:
         amb, field_half = (a.copy() for a in up_many(value, field))
-    if part is not None and (part.bead is not None or part.blobs):
+    if main is not None and (main.bead is not None or main.blobs):
         # Glue at quarter resolution (0.24 mm per pixel), blended in as a coverage map.
         qw, qh = (w + 3) // 4, (h + 3) // 4
         mqx, mqy = _grid_maps(qw, qh, step / 4)
         r_part = rays @ this2part[:3, :3].T
-        glue = GLUE_OPTICS[part.bead.glue].albedo if part.bead is not None else 0.3
-        light_part = part.part2base[:3, :3].T @ light_base
+        glue = GLUE_OPTICS[main.bead.glue].albedo if main.bead is not None else 0.3
+        light_part = main.part2base[:3, :3].T @ light_base
         # only pixels whose grid cell is within reach of glue (bead reach + parallax + a cell)
         t_median = float(np.median(t))
-        reach = 0.8 * part.max_bead_height_mm() + 2.0 * step * t_median / spec.focal_px
-        grid_near = (part.material_margin_mm(q[:, 0], q[:, 1]) < reach) & (part_obj == pi)
+        reach = 0.8 * main.max_bead_height_mm() + 2.0 * step * t_median / spec.focal_px
+        grid_near = (main.material_margin_mm(q[:, 0], q[:, 1]) < reach) & (part_obj == pi)
         rx4, ry4, rz4, near4, qx4, qy4 = _remap_grids(
             (r_part[:, 0], r_part[:, 1], r_part[:, 2], grid_near.astype(np.float64), q[:, 0], q[:, 1]),
             (gh, gw),
@@ -657,7 +657,7 @@ def _ambient_electrons(
         )
         pixel_mm = 4.0 * t_median / spec.focal_px
         cover_q, glue_val = _glue_layer(
-            part, qx4, qy4, (rx4, ry4, rz4), light_part, glue, near4 > 0.0, pixel_mm
+            main, qx4, qy4, (rx4, ry4, rz4), light_part, glue, near4 > 0.0, pixel_mm
         )
         _blend_glue(amb, cover_q, glue_val)
     amb *= field_half
@@ -904,7 +904,9 @@ def render_pair_at(
         w, h = cam.image_size_px
         bright: tuple[slice, slice] | None = (slice(0, 0), slice(0, 0))
         if level > 0:
-            e = _ambient_electrons(world, cam2base, rig, side, eff, level * exposure_scale * spec.full_well_e, gen)
+            e = _ambient_electrons(
+                world, cam2base, rig, side, eff, level * exposure_scale * spec.full_well_e, gen
+            )
             e = np.ascontiguousarray(e, dtype=np.float32)
             if level > 0.3 or world.boards:
                 bright = None  # bright scenes may saturate anywhere

@@ -7,6 +7,7 @@ substrate, then bisecting it, so the hit is exact to ~1e-12 mm, which the ground
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,7 @@ from station.geometry import FloatArray, compose, invert
 MARCH_STEPS = 28
 BISECT_ITERS = 14
 FALSI_ITERS = 5
+SMALL_BATCH_RAYS = 600
 
 
 @dataclass(frozen=True)
@@ -67,15 +69,25 @@ def hit_part(
     rate = np.maximum(-dd[:, 2], 0.08)
     t_top = np.maximum(ts - 1.25 * (hmax + 0.1) / rate - 0.2, 0.0)
     p_sub = oo + ts[:, None] * dd
-    travel = (ts - t_top) * np.linalg.norm(dd[:, :2], axis=1)
-    near = part.material_margin_mm(p_sub[:, 0], p_sub[:, 1]) - travel < 0.05
+    speed_xy = np.linalg.norm(dd[:, :2], axis=1)
+    travel = (ts - t_top) * speed_xy
+    margin = part.material_margin_mm(p_sub[:, 0], p_sub[:, 1])
+    near = margin - travel < 0.05
     if not np.any(near):
         return out
     idx, oo, dd, ts, t_top = idx[near], oo[near], dd[near], ts[near], t_top[near]
+    margin, speed_xy = margin[near], speed_xy[near]
     frac = np.linspace(0.0, 1.0, steps)
     tt = t_top[:, None] + (ts - t_top)[:, None] * frac[None, :]
     pts = oo[:, None, :] + tt[..., None] * dd[:, None, :]
-    below = _surface_gap(part, pts) <= 0.0
+    # Points higher above the substrate than any glue can reach, or provably away from the glue (the margin
+    # to glue at the substrate hit shrinks at most by the in-plane distance from it), lie above the surface
+    # (the ray is above the substrate before its first substrate hit): only the others need the glue.
+    z_rel = pts[..., 2] - part.substrate.height_mm(pts[..., 0], pts[..., 1])
+    low = (z_rel <= hmax) & (margin[:, None] - (ts[:, None] - tt) * speed_xy[:, None] < 0.05)
+    below = np.zeros(z_rel.shape, dtype=bool)
+    if np.any(low):
+        below[low] = _surface_gap(part, pts[low]) <= 0.0
     below[:, -1] = True  # the substrate hit bounds the search
     k = np.argmax(below, axis=1)
     rows = np.arange(len(idx))
@@ -85,12 +97,20 @@ def hit_part(
     if np.any(active):
         lo_a, hi_a = lo[active], hi[active]
         oa, da = oo[active], dd[active]
-        for _ in range(iters):
-            mid = 0.5 * (lo_a + hi_a)
-            g = _surface_gap(part, oa + mid[:, None] * da)
+        # Shrink the brackets by (m + 1) per pass, keeping the first crossing: bisection (m = 1) for many
+        # rays; few rays are dominated by per-call overhead, so they take m = 3 (two bisections per pass).
+        m = 3 if len(lo_a) < SMALL_BATCH_RAYS else 1
+        frac_m = np.arange(1, m + 1) / (m + 1)
+        rows_a = np.arange(len(lo_a))
+        for _ in range(math.ceil(iters / math.log2(m + 1))):
+            grid = lo_a[:, None] + (hi_a - lo_a)[:, None] * frac_m[None, :]
+            g = _surface_gap(part, oa[:, None, :] + grid[..., None] * da[:, None, :])
             inside = g <= 0.0
-            hi_a = np.where(inside, mid, hi_a)
-            lo_a = np.where(inside, lo_a, mid)
+            hit = inside.any(axis=1)
+            first = np.argmax(inside, axis=1)
+            new_lo = np.where(first > 0, grid[rows_a, np.maximum(first - 1, 0)], lo_a)
+            hi_a = np.where(hit, grid[rows_a, first], hi_a)
+            lo_a = np.where(hit, new_lo, grid[:, -1])
         if precise:
             # Illinois regula falsi on the (now tiny, nearly linear) bracket: ~1e-12 mm in a few steps.
             g_lo = _surface_gap(part, oa + lo_a[:, None] * da)
@@ -174,15 +194,22 @@ def occluded(world: World, frame2base: FloatArray, pts: FloatArray, eye: FloatAr
         t_exit = np.minimum((hmax + 0.1 - (oo[:, 2] - sub_here)) / rise + 0.5, dist)
         t_exit = np.maximum(t_exit, 0.02)
         travel = t_exit * np.linalg.norm(dd[:, :2], axis=1)
-        near = part.material_margin_mm(oo[:, 0], oo[:, 1]) - travel < 0.05
+        margin = part.material_margin_mm(oo[:, 0], oo[:, 1])
+        near = margin - travel < 0.05
         if not np.any(near):
             continue
         sel = np.flatnonzero(near)
         frac = np.linspace(0.0, 1.0, 33)[1:]
         tt = 1e-3 + t_exit[sel, None] * frac[None, :]
         p = oo[sel, None, :] + tt[..., None] * dd[sel, None, :]
-        gap = _surface_gap(part, p)
-        blocked[sel] |= np.any(gap < -1e-6, axis=1)
+        # Only points within the glue layer's reach of the substrate, and not provably away from the glue
+        # (the margin to glue shrinks at most by the in-plane distance travelled), can be inside glue.
+        reach = margin[sel, None] - tt * np.linalg.norm(dd[sel, :2], axis=1)[:, None] < 0.05
+        low = (p[..., 2] - part.substrate.height_mm(p[..., 0], p[..., 1]) <= hmax) & reach
+        inside = np.zeros(low.shape, dtype=bool)
+        if np.any(low):
+            inside[low] = _surface_gap(part, p[low]) < -1e-6
+        blocked[sel] |= np.any(inside, axis=1)
     for board in world.boards:
         oo, dd = _to_frame(compose(invert(board.board2base), frame2base), pts, d)
         t, _ = hit_board(board, oo, dd)

@@ -90,6 +90,39 @@ def make_detector(model_dir: str | None, *, fallback_sigma_px: float, seed: int)
     )
 
 
+class MemoDetector:
+    """Runs the wrapped detector once per image and replays the result to every method of the bench.
+
+    The methods that use the detector all see the same detections (they are deterministic), the cascade
+    runs once per image instead of once per method, and its CPU time per pair is recorded so that every
+    method's MT includes it exactly once (``pair_detect_ms``).
+    """
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self._cache: dict[bytes, Any] = {}
+        self.pair_detect_ms = 0.0
+
+    def prime(self, image: Any, keypoints_px: Any, box_px: Any = None) -> None:
+        prime = getattr(self.inner, "prime", None)
+        if prime is not None:
+            prime(image, keypoints_px, box_px)
+
+    def new_pair(self) -> None:
+        self._cache.clear()
+        self.pair_detect_ms = 0.0
+
+    def detect(self, image: Any) -> Any:
+        from station.bench.synthetic import PerturbedTruthDetector
+
+        key = PerturbedTruthDetector.fingerprint(image)
+        if key not in self._cache:
+            c0 = time.thread_time()
+            self._cache[key] = self.inner.detect(image)
+            self.pair_detect_ms += 1e3 * (time.thread_time() - c0)
+        return self._cache[key]
+
+
 def _measure(
     method: str, measurer: dict[str, BeadMeasurer], calib: StereoCalibration, left: Any, right: Any
 ) -> SectionResult:
@@ -102,7 +135,12 @@ def _measure(
 
 def _prime(detector: Any, pair: Any) -> None:
     prime = getattr(detector, "prime", None)
-    if prime is not None and pair.truth.get("keypoints_left_px") is not None:
+    truth = pair.truth
+    if (
+        prime is not None
+        and truth.get("keypoints_left_px") is not None
+        and truth.get("keypoints_right_px") is not None
+    ):
         prime(pair.left, pair.truth["keypoints_left_px"], pair.truth["bbox_left_px"])
         prime(pair.right, pair.truth["keypoints_right_px"], pair.truth["bbox_right_px"])
 
@@ -154,7 +192,8 @@ def run_accuracy(
             estimated, estimate_info = estimate_stereo(seed)
     elif calibration != "true":
         raise ConfigError(f"--calibration must be 'true' or 'estimated', got {calibration!r}")
-    detector, detector_name = make_detector(model_dir, fallback_sigma_px=fallback_sigma_px, seed=seed)
+    inner, detector_name = make_detector(model_dir, fallback_sigma_px=fallback_sigma_px, seed=seed)
+    detector = MemoDetector(inner)
     samples: list[_Sample] = []
     skipped = 0
     render_errors: list[str] = []
@@ -185,11 +224,16 @@ def run_accuracy(
         calib = estimated if estimated is not None else pair.stereo
         sample = _Sample(glue, pair.truth)
         meas = measurers_for(calib)
+        detector.new_pair()
+        _prime(detector, pair)
         for m in methods:
-            _prime(detector, pair)
+            before = detector.pair_detect_ms  # > 0 once the cascade has run for this pair
             t0, c0 = time.perf_counter(), time.thread_time()
             res = _measure(m, meas, calib, pair.left, pair.right)
-            sample.times_ms[m] = 1e3 * (time.thread_time() - c0)
+            cpu_ms = 1e3 * (time.thread_time() - c0)
+            if m != "full-stripe" and before > 0.0:
+                cpu_ms += detector.pair_detect_ms  # replayed detections: add the cascade's time once
+            sample.times_ms[m] = cpu_ms
             sample.wall_ms[m] = 1e3 * (time.perf_counter() - t0)
             sample.results[m] = res
         samples.append(sample)
@@ -222,8 +266,9 @@ def run_accuracy(
                 break
             calib = estimated if estimated is not None else pair.stereo
             meas = measurers_for(calib)
+            detector.new_pair()
+            _prime(detector, pair)
             for m in methods:
-                _prime(detector, pair)
                 res = _measure(m, meas, calib, pair.left, pair.right)
                 if res.detected and res.width_mm is not None and res.height_mm is not None:
                     values.setdefault((m, "width"), []).append(res.width_mm)

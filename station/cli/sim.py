@@ -57,7 +57,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     r.add_argument(
         "--config",
         default=None,
-        help="rig YAML (e.g. configs/sim-cell/rig.yaml, or a file with 'rig: rig.yaml'); default: built-in rig",
+        help="rig YAML (configs/sim-cell/rig.yaml, or a file with 'rig: rig.yaml'); default: built-in rig",
     )
     r.add_argument("--start", type=int, default=0, help="index of the first pair (split one dataset)")
     r.add_argument("--workers", type=int, default=1, help="render in this many processes (same files)")

@@ -92,6 +92,7 @@ class PipelineSettings:
     disagreement_px: float = 4.0  # median epipolar distance of the raw cascade pairs above this
     min_stripe_points: int = 15
     mono_agree_px: float = 0.7  # a single-camera (ray x laser plane) point must land this near a centre
+    one_sided: bool = True  # "ours": a bead found in one image only is searched for in the other's band
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -212,6 +213,15 @@ def _orientation(kp: FloatArray | None, box: tuple[float, float, float, float]) 
     return "columns" if (box[2] - box[0]) >= (box[3] - box[1]) else "rows"
 
 
+@dataclass(frozen=True)
+class _Box:
+    """A stand-in detection: a search box without key points (the one-sided fallback)."""
+
+    box_px: tuple[float, float, float, float]
+    score: float
+    keypoints_px: NDArray[Any] | None
+
+
 class _Clock:
     def __init__(self) -> None:
         self.timing_ms: dict[str, float] = {}
@@ -281,6 +291,17 @@ class BeadMeasurer:
         det_r = _best(self.detector.detect(right), cfg.min_score)
         clock.lap("detect_right")
         result = SectionResult(detected=False, method=cfg.method, timing_ms=clock.timing_ms)
+        one_sided: list[str] = []
+        if (det_l is None) != (det_r is None) and cfg.method == "ours" and cfg.one_sided:
+            # The bead was found in one image only: look for the stripe in the other image where the found
+            # box can appear there (its epipolar band over the working depth range).
+            found, side_missing = (det_l, "right") if det_r is None else (det_r, "left")
+            assert found is not None
+            box = self._transfer_box(found.box_px, "left" if side_missing == "right" else "right")
+            if box is not None:
+                stand_in = _Box(box, 0.5 * float(found.score), None)
+                det_l, det_r = (det_l, stand_in) if side_missing == "right" else (stand_in, det_r)
+                one_sided = [f"no_detection_{side_missing}", "one_side_detected"]
         if det_l is None or det_r is None:
             result.flags += [
                 f"no_detection_{side}" for side, d in (("left", det_l), ("right", det_r)) if d is None
@@ -293,9 +314,9 @@ class BeadMeasurer:
         }
         kp_l0 = None if det_l.keypoints_px is None else np.asarray(det_l.keypoints_px, float).reshape(5, 2)
         kp_r0 = None if det_r.keypoints_px is None else np.asarray(det_r.keypoints_px, float).reshape(5, 2)
-        axis_l = _orientation(kp_l0, det_l.box_px)
-        axis_r = _orientation(kp_r0, det_r.box_px)
-        flags: list[str] = []
+        axis_l = _orientation(kp_l0 if kp_l0 is not None else kp_r0, det_l.box_px)
+        axis_r = _orientation(kp_r0 if kp_r0 is not None else kp_l0, det_r.box_px)
+        flags: list[str] = list(one_sided)
         score = min(float(det_l.score), float(det_r.score))
 
         # --- the paper: refine the key points, triangulate them
@@ -328,7 +349,7 @@ class BeadMeasurer:
                     flags.append("keypoint_off_stripe")
             if raw_disagreement > cfg.disagreement_px:
                 flags.append("lr_disagreement")
-        else:
+        elif not one_sided:
             flags.append("no_keypoints_from_detector")
         clock.lap("refine")
 
@@ -358,7 +379,8 @@ class BeadMeasurer:
                 settings=toe_cfg,
             )
         clock.lap("section")
-        if section is None or not np.all(np.isfinite(section.keypoints_mm)):
+        unreliable = section is not None and any(f.endswith("_toe_not_found") for f in section.flags)
+        if section is None or unreliable or not np.all(np.isfinite(section.keypoints_mm)):
             if section is not None:
                 flags += section.flags
             if min(len(curve_l), len(curve_r)) < cfg.min_stripe_points:
@@ -387,6 +409,43 @@ class BeadMeasurer:
         if max(curve_l.saturated_fraction, curve_r.saturated_fraction) > cfg.saturated_fraction:
             flags.append("saturation")
         return flags
+
+    def _transfer_box(
+        self, box_px: tuple[float, float, float, float], from_side: str
+    ) -> tuple[float, float, float, float] | None:
+        """Where a box of one image can appear in the other: its corners' rays over the working depths
+        (0.7 to 1.4 times the depth where the optical axes pass closest), projected; clipped to the image."""
+        rig = self.rig
+        src, dst = rig.camera(from_side), rig.camera("right" if from_side == "left" else "left")
+        x1, y1, x2, y2 = (float(v) for v in box_px)
+        corners = np.array([[x1, y1], [x2, y1], [x1, y2], [x2, y2], [(x1 + x2) / 2, (y1 + y2) / 2]])
+        rays = src.rays(corners)  # unit rays in the source camera frame
+        depth = self._convergence_mm()
+        pts = np.concatenate([rays * (f * depth / rays[:, 2:3]) for f in (0.7, 1.0, 1.4)])
+        if from_side == "right":  # source frame is the right camera: back to the left camera frame
+            pts = (pts - rig.T) @ rig.R
+        pl, pr = rig.project(pts)
+        proj = pr if from_side == "left" else pl
+        proj = proj[np.all(np.isfinite(proj), axis=1)]
+        if len(proj) == 0:
+            return None
+        w, h = dst.image_size_px
+        bx1, by1 = max(0.0, float(proj[:, 0].min())), max(0.0, float(proj[:, 1].min()))
+        bx2, by2 = min(w - 1.0, float(proj[:, 0].max())), min(h - 1.0, float(proj[:, 1].max()))
+        return (bx1, by1, bx2, by2) if bx2 > bx1 + 4 and by2 > by1 + 4 else None
+
+    def _convergence_mm(self) -> float:
+        """Depth (left camera z) where the two optical axes pass closest: the rig's working distance."""
+        rig = self.rig
+        c_r = -rig.R.T @ rig.T  # right camera centre in the left frame
+        a, b = np.array([0.0, 0.0, 1.0]), rig.R.T @ np.array([0.0, 0.0, 1.0])
+        # closest points of the lines t a and c_r + u b
+        m = np.array([[a @ a, -(a @ b)], [a @ b, -(b @ b)]])
+        try:
+            t, _ = np.linalg.solve(m, np.array([a @ c_r, b @ c_r]))
+        except np.linalg.LinAlgError:
+            return 200.0
+        return float(t) if 20.0 < t < 5000.0 else 200.0
 
     def _blur_mm(self, cloud: StripeCloud, curve_l: StripeCurve, curve_r: StripeCurve) -> float:
         """The image blur (stripe sigma and the ridge detector's smoothing) as a length in the section."""

@@ -34,7 +34,7 @@ _DXY = np.array([[0.25, 0.0, -0.25], [0.0, 0.0, 0.0], [-0.25, 0.0, 0.25]], dtype
 class StripeCurve:
     """Stripe centres found in one image (image pixels, distorted), sorted along the main scan axis.
 
-    ``contrast`` is the smoothed peak minus the ROI background (grey levels) per centre, ``saturated``
+    ``contrast`` is the smoothed peak minus its scan line's background (grey levels) per centre, ``saturated``
     whether the raw pixel under it touched the top of the 8-bit range, ``normal_px`` the unit direction
     across the stripe there.
     """
@@ -73,18 +73,22 @@ def clip_roi(roi_px: tuple[float, float, float, float], shape: tuple[int, ...]) 
     return x1, y1, x2, y2
 
 
-def stripe_width_px(sub: FloatArray, axis: str) -> tuple[float, float, float]:
-    """(median FWHM across the stripe, background, noise) of an ROI, from its scan-line maxima."""
+def stripe_width_px(sub: FloatArray, axis: str) -> tuple[float, FloatArray, float]:
+    """(median FWHM across the stripe, background per scan line, noise) of an ROI.
+
+    The background of each scan line is its median (the stripe is a few pixels of it), so a dark bead
+    between bright substrate does not hide its own faint stripe. The noise comes from differences between
+    neighbouring pixels across the stripe (robust to the stripe, to texture and to uneven lighting).
+    """
     across = sub if axis == "columns" else sub.T
-    # The stripe can fill a good part of a tight ROI, so only the darker half estimates the noise.
-    low, background = np.percentile(across, [15.87, 50.0])
-    background = float(background)
-    noise = float(background - low) + 0.5
+    background = np.median(across, axis=0)
+    diffs = np.abs(np.diff(across, axis=0))
+    noise = float(1.4826 * np.median(diffs) / np.sqrt(2.0)) + 0.5
     peak = across.max(axis=0)
     strong = peak - background > max(10.0, 5.0 * noise)
     if not np.any(strong):
         return 0.0, background, noise
-    half = background + 0.5 * (peak[strong] - background)
+    half = background[strong] + 0.5 * (peak[strong] - background[strong])
     fwhm = float(np.median(np.sum(across[:, strong] >= half[None, :], axis=0)))
     return fwhm, background, noise
 
@@ -100,9 +104,9 @@ def extract_centres(
 ) -> StripeCurve:
     """Sub-pixel stripe centres (Steger) inside ``roi_px`` (x1, y1, x2, y2 inclusive; None = all).
 
-    A centre counts when the smoothed stripe stands ``min_contrast_grey`` above the ROI background and
-    ``min_snr`` times above its noise. ``sigma_px`` (the smoothing scale) defaults to the stripe's own
-    Gaussian sigma estimated from its full width at half maximum, clipped to 1..4 px.
+    A centre counts when the smoothed stripe stands ``min_contrast_grey`` above its scan line's background
+    and ``min_snr`` times above the ROI's noise. ``sigma_px`` (the smoothing scale) defaults to the
+    stripe's own Gaussian sigma estimated from its full width at half maximum, clipped to 1..4 px.
     """
     if axis not in ("columns", "rows"):
         raise ValueError(f"axis must be 'columns' or 'rows', got {axis!r}")
@@ -111,7 +115,7 @@ def extract_centres(
     x1, y1, x2, y2 = clip_roi(roi_px or (0, 0, image.shape[1] - 1, image.shape[0] - 1), image.shape)
     if x2 - x1 < 4 or y2 - y1 < 4:
         return empty_curve(axis)
-    fwhm, background, noise = stripe_width_px(image[y1 : y2 + 1, x1 : x2 + 1].astype(np.float32), axis)
+    fwhm, _, noise = stripe_width_px(image[y1 : y2 + 1, x1 : x2 + 1].astype(np.float32), axis)
     if fwhm <= 0.0:
         return empty_curve(axis)
     sigma = float(np.clip(fwhm / 2.355, 1.0, 4.0)) if sigma_px is None else float(sigma_px)
@@ -143,7 +147,10 @@ def extract_centres(
     curv = gxx * nx * nx + 2.0 * gyx * nx * ny + gyy * ny * ny
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -(gx * nx + gy * ny) / curv
-    contrast = g - background
+    # Background per scan line (its median across the stripe), on the smoothed, padded ROI; never above the
+    # ROI's median, for scan lines that run along a stretch of stripe (a steep flank scanned by columns).
+    line_bg = np.median(g, axis=0)[None, :] if axis == "columns" else np.median(g, axis=1)[:, None]
+    contrast = g - np.minimum(line_bg, float(np.median(g)))
     # a true centre is curved across like the stripe itself: -g'' >= a third of contrast / sigma_total^2
     sigma_total2 = (fwhm / 2.355) ** 2 + sigma**2
     ok = (

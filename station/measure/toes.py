@@ -274,9 +274,10 @@ def analyse_section(
         under_floor = np.nonzero(h_side < 2.0 * noise)[0]
         foot_i = int(under_floor[0]) if len(under_floor) else len(s_side) - 1
         jumps = np.nonzero(np.abs(np.diff(s_side[: foot_i + 1])) > gap_mm)[0]  # gaps up to the foot only
-        for g in jumps:  # the first gap going outward that spans the drop from flank to substrate
+        # the gap nearest the substrate (the last going outward) that spans a drop from flank to substrate
+        for g in jumps[::-1]:
             h_in, h_out = float(h_side[g]), float(h_side[g + 1])
-            if h_in >= lo and h_out < max(3.0 * lo, 0.5 * h_in):
+            if h_in >= lo and h_out < 3.0 * lo:
                 flags.append(f"{side_name}_stripe_gap")
                 s_in, s_out = float(s_side[g]), float(s_side[g + 1])
                 lo_s, hi_s = min(s_in, s_out), max(s_in, s_out)
@@ -338,6 +339,14 @@ def analyse_section(
                 t_top, d_top = t_q, d_q
     top = np.array([s_toe[0], r_toe[0]]) + t_top * chord + d_top * perp
     kp[A] = _to3d(origin, axis_s, axis_r, top[:1], top[1:])[0]
+    if seed_s is not None:
+        # No stripe where the seed puts the apex (black glue swallowing the laser on the crown): the data
+        # cannot show the top, so the seed's apex (in the laser plane) stands in, and the flag says so.
+        reach = max(0.5, 0.1 * float(s_toe[1] - s_toe[0]))
+        if not np.any(np.abs(s - seed_s[A]) <= reach):
+            flags.append("apex_unseen")
+            a_pt = np.asarray(initial_keypoints_mm, dtype=np.float64)[A]
+            kp[A] = a_pt - float((a_pt - origin) @ normal) * normal
     section = _section(pts, s, r, height, origin, normal, axis_s, axis_r, kp, noise, plane_rms, flags)
     section.inlier_fraction = inlier_fraction
     return section

@@ -108,6 +108,7 @@ class RunEngine:
         }
         self._sections_done = 0
         self._sections_todo = 0
+        self._revisiting = False
 
     # ------------------------------------------------------------------------------------ operator side
 
@@ -156,6 +157,7 @@ class RunEngine:
         t0 = time.monotonic()
         try:
             self._loop(self.ctx.plan.moves_for(todo), worker)
+            self._revisit(todo, worker)
             if self._abort.is_set():
                 outcome = Outcome.ABORTED
             elif self._stop.is_set():
@@ -310,6 +312,30 @@ class RunEngine:
         target[:3, 3] += distance_mm * normal
         return Move("retract", target, None, seam_index)
 
+    def _revisit(self, todo: set[int], worker: MeasureWorker) -> None:
+        """Sections left not measured (a lost pair, a low-confidence measurement) get one more visit: a
+        fresh exposure often succeeds where speckle, a glint or a dropped frame spoiled the first."""
+        if self._stop.is_set() or self._abort.is_set() or self.ctx.dry_run:
+            return
+        if not worker.drain(timeout_s=30.0 + 5.0 * self.ctx.config.config.measure.queue_size):
+            return
+        assert self.run_id is not None
+        plan = self.ctx.plan
+        index = {p.spec.section_id: i for i, p in enumerate(plan.sections)}
+        redo = {
+            index[r["section_id"]]
+            for r in self.store.sections(self.run_id)
+            if r["status"] == "not_measured"
+            and index.get(r["section_id"]) in todo
+            and plan.sections[index[r["section_id"]]].spec.measure.revisit_not_measured
+        }
+        if not redo:
+            return
+        log.info("revisiting %d section(s) not measured", len(redo))
+        self._emit("revisit", {"sections": sorted(plan.sections[i].spec.section_id for i in redo)})
+        self._revisiting = True
+        self._loop(plan.moves_for(redo), worker)
+
     def _move(self, move: Move) -> None:
         m = self.ctx.plan.recipe.motion
         t = time.monotonic()
@@ -377,6 +403,8 @@ class RunEngine:
                 # stop-and-go: the arm stands still through the exposure, so the pose at the trigger is the
                 # pose at the exposure; the worker fetches the pair while the arm moves on
                 t_exposure_s = event.t_host_s + 0.5e-6 * cap.pulse_width_us
+                if self._revisiting:
+                    flags.append("revisited")
                 job = CaptureJob(index, section, event, None, self.robot.pose_at(t_exposure_s), flags)
                 job.deferred = True
                 job.frame_timeout_s = params.frame_timeout_s
@@ -391,6 +419,8 @@ class RunEngine:
                 continue
             if attempt > 1:
                 flags.append("recaptured")
+            if self._revisiting:
+                flags.append("revisited")
             tcp2base = self.robot.pose_at(pair.t_exposure_s)
             return CaptureJob(index, section, event, pair, tcp2base, flags)
         return CaptureJob(index, section, event, None, None, flags)
@@ -481,7 +511,8 @@ class RunEngine:
                     "offset_mm": result.offset_mm,
                 },
             )
-        self._sections_done += 1
+        if not self._revisiting:
+            self._sections_done += 1
         self._emit("section", {**row, "done": self._sections_done, "planned": len(self.ctx.plan.sections)})
 
     # --------------------------------------------------------------------------------------- cleanup

@@ -40,6 +40,7 @@ class Recorder:
             raise InputError(f"{self.folder}: already holds a recording; choose an empty folder")
         (self.folder / FRAMES).mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        self._written: set[int] = set()
 
     def write_manifest(
         self,
@@ -81,7 +82,8 @@ class Recorder:
         tcp2base: np.ndarray,
         measurement: dict[str, Any],
     ) -> None:
-        stem = f"{seq:06d}"
+        stem = f"{seq:06d}" if seq not in self._written else f"{seq:06d}-t{event.trigger_id}"
+        self._written.add(seq)
         left, right = f"{FRAMES}/{stem}_left.png", f"{FRAMES}/{stem}_right.png"
         for rel, img in ((left, pair.left), (right, pair.right)):
             if not cv2.imwrite(str(self.folder / rel), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
@@ -104,7 +106,12 @@ class Recorder:
             with (self.folder / EVENTS).open("a", encoding="utf-8") as fh:
                 fh.write(dumps(line) + "\n")
             with (self.folder / MEASUREMENTS).open("a", encoding="utf-8") as fh:
-                fh.write(dumps({"seq": seq, "section_id": section_id, **measurement}) + "\n")
+                fh.write(
+                    dumps(
+                        {"seq": seq, "section_id": section_id, "trigger_id": pair.trigger_id, **measurement}
+                    )
+                    + "\n"
+                )
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ def replay(folder: str | Path, measurer: Measurer | None = None, timeout_s: floa
 
         measurer, _ = build_measurer(loaded, stereo)
     camera = build_device("camera", DeviceConfig(backend="replay", params={"recording_dir": str(rec.folder)}))
-    recorded = {m["seq"]: m for m in rec.measurements}
+    recorded = {(m["seq"], m.get("trigger_id")): m for m in rec.measurements}
     rows: list[dict[str, Any]] = []
     max_diff = 0.0
     verdicts_match = True
@@ -70,7 +70,9 @@ def replay(folder: str | Path, measurer: Measurer | None = None, timeout_s: floa
             outcome = measurer(pair)
             tcp2base = np.asarray(event["tcp2base"], dtype=float)
             result = judge_section(section, outcome, tcp2base @ hand_eye.cam2tcp)
-            before = recorded.get(event["seq"], {})
+            before = recorded.get((event["seq"], event["trigger_id"])) or recorded.get(
+                (event["seq"], None), {}
+            )
             row: dict[str, Any] = {
                 "section_id": event["section_id"],
                 "verdict": result.verdict,

@@ -191,7 +191,7 @@ def test_interlock_opened_is_a_latched_safety_stop(tmp_path: Path) -> None:
         assert s.store.active_latch() is not None
 
 
-def test_camera_timeouts_retry_once_then_lose_only_that_section(tmp_path: Path) -> None:
+def test_camera_timeouts_retry_once_then_the_lost_section_is_revisited(tmp_path: Path) -> None:
     with session(tmp_path) as s:
 
         def drop(n: int) -> None:
@@ -206,7 +206,8 @@ def test_camera_timeouts_retry_once_then_lose_only_that_section(tmp_path: Path) 
         assert summary.outcome == Outcome.COMPLETED
         by_id = {r["section_id"]: r for r in summary.sections}
         assert "recaptured" in by_id["flange:001"]["flags"] and by_id["flange:001"]["verdict"] == "OK"
-        assert by_id["flange:002"]["status"] == "not_measured"
+        assert by_id["flange:002"]["status"] == "no_bead"  # both attempts lost, then the revisit: the gap
+        assert "revisited" in by_id["flange:002"]["flags"]
         assert by_id["flange:003"]["status"] == "no_bead"  # the gap
         assert summary.verdict == "NOK"
         s.assert_safe(summary)

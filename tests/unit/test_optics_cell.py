@@ -35,7 +35,7 @@ def test_chessboard_corners_match_the_truth() -> None:
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001)
     for img, truth in ((p.left, view.corners_left_px), (p.right, view.corners_right_px)):
-        ok, corners = cv2.findChessboardCorners(img, board.pattern_size(), flags)
+        ok, corners = cv2.findChessboardCorners(img, board.pattern_size(), flags=flags)
         assert ok
         c = cv2.cornerSubPix(img, corners, (6, 6), (-1, -1), crit).reshape(-1, 2)
         if np.linalg.norm(c[0] - truth[0]) > np.linalg.norm(c[0] - truth[-1]):
@@ -49,7 +49,7 @@ def test_charuco_corners_and_ids_match_the_truth() -> None:
     cam2base = make_transform(np.array([0.0, 0.3, 0.0]), [300.0, -80.0, 250.0])
     board = board_facing(cam2base, CalibrationBoard(kind="charuco"), 195.0, (-0.25, 0.3, -0.5))
     p = render_pair_at(World(boards=(board,)), cam2base, rig, 4, laser_on=False, ambient_fullwell=0.6)
-    detector = cv2.aruco.CharucoDetector(make_charuco(board))
+    detector = cv2.aruco.CharucoDetector(make_charuco(board))  # type: ignore[arg-type]
     view = p.boards[0]
     for img, truth in ((p.left, view.corners_left_px), (p.right, view.corners_right_px)):
         corners, ids, _, _ = detector.detectBoard(img)

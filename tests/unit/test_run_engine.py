@@ -373,7 +373,8 @@ def test_protective_stop_faults_latches_keeps_sections_and_resume_finishes(h: Ha
     assert sum(1 for r in second.sections if r["copied_from"] == first.run_id) == 7
 
 
-def test_a_missing_pair_is_retried_once_then_the_section_is_not_measured(h: Harness) -> None:
+def test_a_missing_pair_is_retried_once_then_the_section_is_not_measured(tmp_path: Path) -> None:
+    h = Harness(tmp_path, RECIPE.replace("beads:", "measure: {revisit_not_measured: false}\nbeads:"))
     h.camera.drop = {3, 5, 6}  # trigger 3: retry succeeds (4); triggers 5 and 6: section lost
     summary = h.run()
     by_id = {r["section_id"]: r for r in summary.sections}
@@ -497,17 +498,23 @@ def test_measurement_overlaps_motion_through_the_bounded_queue(h: Harness) -> No
     assert summary.timing["pipeline_wait_s"] < summary.timing["measure_busy_s"]
 
 
-def test_measure_errors_become_not_measured_sections(h: Harness) -> None:
+def test_measure_errors_become_not_measured_sections_then_the_revisit_measures_them(h: Harness) -> None:
     def flaky(pair: FramePair) -> MeasureOutcome:
         if pair.trigger_id == 4:
             raise ValueError("bad image")
         return truth_measurer(pair)
 
     h.measurer = flaky
-    summary = h.run()
-    bad = [r for r in summary.sections if r["status"] == "not_measured"]
-    assert [r["section_id"] for r in bad] == ["s1:003"]
-    assert "measure_error" in bad[0]["flags"]
+    first: list[dict[str, Any]] = []
+    engine = h.engine()
+    engine._on_event = lambda k, p: first.append(p) if k == "section" and p["status"] != "measured" else None
+    summary = engine.run()
+    assert [(r["section_id"], "measure_error" in r["flags"]) for r in first] == [("s1:003", True)]
+    again = next(r for r in summary.sections if r["section_id"] == "s1:003")
+    assert again["status"] == "measured" and "revisited" in again["flags"] and again["trigger_id"] == 22
+    assert summary.verdict == "OK" and len(h.board.triggers) == 22
+    # the revisit is one approach, the section and a retract after the seam's retract
+    assert len(h.robot.moves) == 23 + 3
 
 
 def test_dry_run_moves_without_laser_or_capture(h: Harness) -> None:
@@ -542,7 +549,9 @@ def test_device_errors_on_start_leave_the_run_idle(h: Harness) -> None:
 
 
 def test_deferred_fetch_moves_on_after_the_exposure_and_loses_only_the_missing_pair(tmp_path: Path) -> None:
-    text = RECIPE.replace("motion:", "capture: {fetch: deferred}\nmotion:")
+    text = RECIPE.replace(
+        "motion:", "capture: {fetch: deferred}\nmeasure: {revisit_not_measured: false}\nmotion:"
+    )
     h = Harness(tmp_path, text)
     h.camera.drop = {4}
     summary = h.run()

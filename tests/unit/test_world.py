@@ -115,3 +115,38 @@ def test_board_facing_puts_the_board_centre_on_the_camera_axis() -> None:
     centre_cam = transform_points(invert(cam2base) @ board.board2base, np.array([[w / 2, h / 2, 0.0]]))
     assert np.allclose(centre_cam, [[0.0, 0.0, 210.0]])
     assert board.inner_corners_mm().shape == ((board.squares_x - 1) * (board.squares_y - 1), 3)
+
+
+def test_a_bead_evaluated_once_still_copies_from_its_fields() -> None:
+    """Caches live outside the instance: ``Bead(**bead.__dict__)`` (used to add defects) keeps working."""
+    bead = Bead(width_mm=6.0, height_mm=2.0, width_variation=((0.1, 50.0, 0.3),))
+    w0, h0, _ = bead.profile_at(np.array([10.0, 20.0]), 100.0)
+    copy = Bead(**{**bead.__dict__, "defects": (Defect("neck", 60.0, 10.0, 0.5),)})
+    w1, h1, _ = copy.profile_at(np.array([10.0, 20.0]), 100.0)
+    assert np.array_equal(w0, w1) and np.array_equal(h0, h1)
+    assert w0[0] == pytest.approx(6.0 * (1.0 + 0.1 * math.sin(2 * math.pi * 10.0 / 50.0 + 0.3)), abs=1e-12)
+
+
+def test_closest_point_pruning_matches_a_plain_search_over_every_segment() -> None:
+    """Segments are visited nearest first and pruned; the answer is the plain minimum over all of them."""
+    from simulators.world import _segment_closest, random_seam
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        seam = random_seam(rng)
+        x, y = rng.uniform(-150, 450, 2000), rng.uniform(-350, 350, 2000)
+        s, d = seam.closest(x, y)
+        best = np.full(x.shape, np.inf)
+        s_ref, d_ref = np.zeros_like(x), np.zeros_like(x)
+        start = 0.0
+        for seg in seam.segments:
+            dist, s_k, d_k = _segment_closest(seg, start, x, y)
+            better = dist < best
+            best, s_ref, d_ref = (
+                np.where(better, dist, best),
+                np.where(better, s_k, s_ref),
+                np.where(better, d_k, d_ref),
+            )
+            start += seg.length_mm
+        assert np.array_equal(s, s_ref) and np.array_equal(d, d_ref)
+        assert np.allclose(np.abs(d), best, atol=1e-9)
