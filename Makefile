@@ -24,6 +24,11 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy
 	$(VENV)/bin/lint-imports
 
+# A complete simulated inspection with the shipped models: starts the simulated cell, runs the demo recipe,
+# prints the section table and verdict, writes demo-output/report/, stops the cell.
+demo: $(STAMP)
+	$(PY) -m simulators.demo
+
 test: lint
 	$(VENV)/bin/pytest -q -n 2 --dist loadgroup $(PYTEST_ARGS)
 

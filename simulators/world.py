@@ -394,7 +394,7 @@ class Bead:
             arg = np.multiply.outer(rate, sa)
             arg += phase.reshape((-1,) + (1,) * sa.ndim)
             np.sin(arg, out=arg)
-            var = np.tensordot(amps.T, arg, axes=1)
+            var = (amps.T @ arg.reshape(len(rate), -1)).reshape((2, *sa.shape))
             w = self.width_mm * (1.0 + var[0])
             h = self.height_mm * (1.0 + var[1])
         else:

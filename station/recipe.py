@@ -352,8 +352,18 @@ def check_references(recipe: Recipe) -> list[tuple[tuple[Any, ...], str]]:
             problems.append(
                 (("seams", i, "bead"), f"unknown bead spec {seam.bead!r}; defined: {sorted(recipe.beads)}")
             )
-        if np.linalg.norm(seam.normal) < 1e-9:
+        normal = np.asarray(seam.normal, dtype=float)
+        if np.linalg.norm(normal) < 1e-9:
             problems.append((("seams", i, "normal"), "the surface normal must not be the zero vector"))
+        else:
+            pts = np.asarray(seam.path.points, dtype=float)
+            for j, seg in enumerate(np.diff(pts, axis=0)):
+                t = seg / max(float(np.linalg.norm(seg)), 1e-12)
+                if np.linalg.norm(np.cross(normal / np.linalg.norm(normal), t)) < 1e-3:
+                    problems.append(
+                        (("seams", i, "path", "points", j + 1), "the path runs along the surface normal here")
+                    )
+                    break
         length = _polyline_length(np.asarray(seam.path.points, dtype=float))
         if seam.path.start_offset_mm > length:
             problems.append(

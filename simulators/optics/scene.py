@@ -20,6 +20,7 @@ MARCH_STEPS = 28
 BISECT_ITERS = 14
 FALSI_ITERS = 5
 SMALL_BATCH_RAYS = 600
+SMALL_BATCH_SECTIONS = 3
 
 
 @dataclass(frozen=True)
@@ -99,7 +100,7 @@ def hit_part(
         oa, da = oo[active], dd[active]
         # Shrink the brackets by (m + 1) per pass, keeping the first crossing: bisection (m = 1) for many
         # rays; few rays are dominated by per-call overhead, so they take m = 3 (two bisections per pass).
-        m = 3 if len(lo_a) < SMALL_BATCH_RAYS else 1
+        m = SMALL_BATCH_SECTIONS if len(lo_a) < SMALL_BATCH_RAYS else 1
         frac_m = np.arange(1, m + 1) / (m + 1)
         rows_a = np.arange(len(lo_a))
         for _ in range(math.ceil(iters / math.log2(m + 1))):

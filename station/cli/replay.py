@@ -6,6 +6,7 @@ Exit 0 when every section is reproduced exactly (same values, same verdicts), 1 
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -13,12 +14,19 @@ def _run(args: argparse.Namespace) -> int:
     from station.run.replay import replay
 
     result = replay(args.recording)
+    if result.models_changed:
+        print(
+            f"station replay: the models differ from the recording's ({', '.join(result.models_changed)}); "
+            "values can only be reproduced with the models the run used",
+            file=sys.stderr,
+        )
     if args.json:
         emit_json(
             {
                 "reproduced": result.reproduced,
                 "max_abs_diff": result.max_abs_diff if result.max_abs_diff != float("inf") else None,
                 "verdicts_match": result.verdicts_match,
+                "models_changed": result.models_changed,
                 "sections": result.sections,
             }
         )

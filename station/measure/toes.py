@@ -289,7 +289,8 @@ def analyse_section(
                         b_pt = np.asarray(initial_keypoints_mm, dtype=np.float64)[b_i]
                         bead_end = b_pt - float((b_pt - origin) @ normal) * normal  # into the laser plane
                 else:
-                    toe = 0.5 * (s_in + s_out)
+                    inside = toe is not None and lo_s <= toe <= hi_s
+                    toe = toe if inside else 0.5 * (s_in + s_out)  # unseeded: the flank, else the middle
                 break
         if toe is None:
             flags.append(f"{side_name}_toe_not_found")

@@ -30,6 +30,7 @@ class ReplayResult:
     sections: list[dict[str, Any]]
     max_abs_diff: float
     verdicts_match: bool
+    models_changed: list[str]  # model files whose hash differs from the recording's (explains a mismatch)
 
     @property
     def reproduced(self) -> bool:
@@ -50,10 +51,15 @@ def replay(folder: str | Path, measurer: Measurer | None = None, timeout_s: floa
     parsed = parse_recipe_document(rec.manifest["recipe"]["text"], f"{rec.folder}/manifest.yaml#recipe")
     plan = plan_run(parsed.recipe, config, hand_eye.cam2tcp)
     by_id = {p.spec.section_id: p for p in plan.sections}
+    models_changed: list[str] = []
     if measurer is None:
         from station.run.measure import build_measurer
+        from station.run.session import model_facts
 
-        measurer, _ = build_measurer(loaded, stereo)
+        measurer, model_dir = build_measurer(loaded, stereo)
+        then = ((rec.manifest.get("versions") or {}).get("models") or {}).get("sha256") or {}
+        now = model_facts(model_dir).get("sha256") or {}
+        models_changed = sorted(k for k in set(then) | set(now) if then.get(k) != now.get(k))
     camera = build_device("camera", DeviceConfig(backend="replay", params={"recording_dir": str(rec.folder)}))
     recorded = {(m["seq"], m.get("trigger_id")): m for m in rec.measurements}
     rows: list[dict[str, Any]] = []
@@ -89,4 +95,4 @@ def replay(folder: str | Path, measurer: Measurer | None = None, timeout_s: floa
             rows.append(row)
     finally:
         camera.close()
-    return ReplayResult(rows, max_diff, verdicts_match)
+    return ReplayResult(rows, max_diff, verdicts_match, models_changed)

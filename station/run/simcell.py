@@ -90,7 +90,10 @@ class SimCellProcess:
                         return doc
         finally:
             sel.close()
-        code = self.proc.poll()
+        try:  # its stdout closed: give it a moment to exit, so the error can say how
+            code: int | None = self.proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            code = None
         hint = f" (see {self.log_path})" if self.log_path else ""
         raise CommError(
             f"the simulated cell did not report ready within {self.start_timeout_s:.0f} s"

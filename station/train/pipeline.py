@@ -100,15 +100,23 @@ class ImageStore:
         self.folder = folder
         folder.mkdir(parents=True, exist_ok=True)
 
-    def ensure(self, render: Renderer, seeds: list[int], tick: Callable[[], None]) -> None:
+    def ensure(self, render: Renderer, seeds: list[int], tick: Callable[[], None]) -> list[int]:
+        """Render what is missing; returns the seeds the renderer failed on (skipped, reported)."""
+        failed: list[int] = []
         for seed in seeds:
             doc_path = self.folder / f"{seed:09d}.json"
             if not doc_path.is_file():
-                pair = render(seed)
+                try:
+                    pair = render(seed)
+                except Exception:  # a renderer bug on one seed must not end a 40-minute run
+                    failed.append(seed)
+                    tick()
+                    continue
                 cv2.imwrite(str(self.folder / f"{seed:09d}_left.png"), pair.left)
                 cv2.imwrite(str(self.folder / f"{seed:09d}_right.png"), pair.right)
                 doc_path.write_text(json.dumps(pair.truth))
             tick()
+        return failed
 
     def items(self, seeds: list[int], flip_seed: int) -> Iterator[tuple[np.ndarray, Truth]]:
         """Both sides of every pair; each image flipped horizontally with probability 0.5."""
@@ -239,7 +247,8 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
     with Progress(*columns, console=console, transient=False) as progress:
         t0 = time.perf_counter()
         task = progress.add_task("render training pairs", total=len(seeds), info="")
-        store.ensure(render, seeds, lambda: progress.advance(task))
+        render_failures = store.ensure(render, seeds, lambda: progress.advance(task))
+        seeds = [s for s in seeds if s not in set(render_failures)]
         timings["render_s"] = time.perf_counter() - t0
         items = list(store.items(seeds, flip_seed=config.seed))
         for stage in ("pnet", "rnet", "onet"):  # placeholders so mining can open the folder; overwritten
@@ -341,6 +350,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
         "batch_size": config.batch_size,
         "threads": config.threads,
         "cascade": settings,
+        "render_failures": render_failures,
         "timings_s": {k: round(v, 1) for k, v in timings.items()},
         "stages": stages,
         "held_out": metrics,
@@ -356,7 +366,12 @@ def _held_out(
     """Fresh pairs from a seed range never used in training."""
     for i in range(config.eval_pairs):
         seed = config.eval_seed + i
-        pair = render(seed)
+        try:
+            pair = render(seed)
+        except Exception:  # counted by the caller through the image count; a renderer bug is not ours
+            tick()
+            tick()
+            continue
         for side, image in (("left", pair.left), ("right", pair.right)):
             yield f"{seed}_{side}", image, Truth.from_json(pair.truth, side)
             tick()

@@ -24,6 +24,9 @@ RECORDING = Path(__file__).resolve().parent / "recordings" / "gap-at-80mm"
 
 def test_replay_reproduces_the_recorded_measurements_exactly() -> None:
     result = replay(RECORDING)
+    assert not result.models_changed, (
+        "the shipped models changed since the recording was made: regenerate it (command above)"
+    )
     assert [r["section_id"] for r in result.sections] == ["flange:000", "flange:001"]
     assert [r["verdict"] for r in result.sections] == ["OK", "NOK"]
     assert result.verdicts_match

@@ -102,3 +102,21 @@ def test_sensor_noise_and_texture_add_fine_grain(plain: RenderedPair) -> None:
         return float((patch - cv2.GaussianBlur(patch, (0, 0), 3.0)).std())
 
     assert grain(noisy.left) > 2.0 * grain(plain.left) + 0.2
+
+
+@pytest.mark.parametrize(("sigma_px", "width_tol"), [(1.0, 0.05), (5.0, 0.02), (10.0, 0.02), (14.0, 0.02)])
+def test_splat_keeps_energy_centroid_and_width_of_every_spot(sigma_px: float, width_tol: float) -> None:
+    """Wide spots go through a coarser grid; energy and centroid stay exact and the width within 2 % (narrow
+    spots: within the bilinear splat's sub-pixel variance)."""
+    from simulators.optics.imaging import SIGMA_LEVELS_PX, splat
+
+    px = np.array([[300.37, 200.71]])
+    img = splat((480, 640), px, np.array([1000.0]), np.array([sigma_px])).astype(np.float64)
+    yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+    total = img.sum()
+    cx, cy = (img * xx).sum() / total, (img * yy).sum() / total
+    sx = np.sqrt((img * (xx - cx) ** 2).sum() / total)
+    level = SIGMA_LEVELS_PX[np.argmin(np.abs(np.log(np.sqrt(sigma_px**2 - 1 / 6)) - np.log(SIGMA_LEVELS_PX)))]
+    assert total == pytest.approx(1000.0, rel=1e-5)
+    assert (cx, cy) == pytest.approx((300.37, 200.71), abs=1e-3)
+    assert sx == pytest.approx(np.sqrt(level**2 + 1 / 6), rel=width_tol)

@@ -172,3 +172,23 @@ def test_rendered_pair_from_the_optics_simulator() -> None:
     assert res.detected, res.flags
     assert abs(res.width_mm - pair.truth["width_mm"]) < 0.4
     assert abs(res.height_mm - pair.truth["height_mm"]) < 0.1
+
+
+class OneSided(PerturbedTruthDetector):
+    """Finds the bead in the left image only (a miss on the right)."""
+
+    def __init__(self, pair) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(sigma_px=1.0, seed=4)
+        self.prime(pair.left, pair.truth["keypoints_left_px"], pair.truth["bbox_left_px"])
+
+
+def test_a_bead_found_in_one_image_is_searched_for_in_the_other(pairs) -> None:  # type: ignore[no-untyped-def]
+    pair = pairs[0]
+    res = measure_pair(pair.left, pair.right, pair.stereo, OneSided(pair))
+    assert res.detected, res.flags
+    assert {"one_side_detected", "no_detection_right"} <= set(res.flags)
+    assert abs(res.width_mm - pair.truth["width_mm"]) < 0.25
+    assert abs(res.height_mm - pair.truth["height_mm"]) < 0.05
+    # the paper's method needs both images: there it stays a miss
+    paper = measure_pair(pair.left, pair.right, pair.stereo, OneSided(pair), PipelineSettings(method="refined"))
+    assert not paper.detected and paper.flags == ["no_detection_right"]

@@ -196,7 +196,7 @@ def _paths(doc: object, prefix: tuple = ()) -> list[tuple]:  # type: ignore[type
 _ALL_PATHS = _paths(_BASE)[1:]
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.tuples(st.sampled_from(_ALL_PATHS), _VALUES, st.booleans()), min_size=1, max_size=4))
 def test_mutated_recipes_never_crash_the_parser(mutations) -> None:  # type: ignore[no-untyped-def]
     import copy
