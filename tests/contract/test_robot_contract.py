@@ -81,6 +81,19 @@ def test_move_joint_reaches_the_joint_target(sim: URControllerSim, robot: URRobo
     robot.move_joint(q0, speed_rad_s=1.5, accel_rad_s2=6.0)
 
 
+def _sim_pose_when_computed(sim: URControllerSim, t_s: float, timeout_s: float) -> np.ndarray:
+    """The simulator's true pose at ``t_s``, once its control loop has got there (a loaded CI machine can
+    leave the 500 Hz loop some milliseconds behind the wall clock)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return sim.tcp_pose_at(t_s)
+        except ValueError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.002)
+
+
 def test_pose_at_follows_the_true_trajectory_of_a_100_mm_s_move(sim: URControllerSim, robot: URRobot) -> None:
     """Fly-by capture: the pose at a trigger time, during the cruise phase of a 100 mm/s linear move.
 
@@ -99,7 +112,7 @@ def test_pose_at_follows_the_true_trajectory_of_a_100_mm_s_move(sim: URControlle
         while mover.is_alive():
             t = time.monotonic() - 0.03  # a trigger 30 ms ago
             if t_start + 0.1 < t < t_start + 0.5:
-                truth = sim.tcp_pose_at(t)
+                truth = _sim_pose_when_computed(sim, t, timeout_s=1.0)
                 errors.append(float(np.linalg.norm(robot.pose_at(t)[:3, 3] - truth[:3, 3])))
             time.sleep(0.02)
     finally:

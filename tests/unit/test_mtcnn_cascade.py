@@ -25,6 +25,8 @@ from station.measure.mtcnn import (
 from station.train.export import export_cascade
 from station.train.nets import build
 
+torch.set_num_threads(1)  # the CI machine has 2 shared cores: oversubscribing costs 3x
+
 
 def test_nms_union_and_min_differ_for_a_nested_box() -> None:
     boxes = np.array([[0.0, 0, 99, 99], [0, 0, 49, 49]])  # +1 areas: 10000 and 2500, inside each other

@@ -23,6 +23,8 @@ from station.train.samples import iou
 REF_BOX = np.array([175.65, 117.01, 356.03, 336.52])
 REF_POINTS = np.array([[220.82, 309.42, 268.28, 232.92, 305.94], [192.31, 185.10, 237.75, 278.53, 274.14]]).T
 
+torch.set_num_threads(1)  # the CI machine has 2 shared cores: oversubscribing costs 3x
+
 
 @pytest.fixture(scope="module")
 def face_models(tmp_path_factory: pytest.TempPathFactory) -> Path:

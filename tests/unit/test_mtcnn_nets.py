@@ -12,6 +12,8 @@ import torch
 from station.train.export import export_onnx
 from station.train.nets import ONet, PNet, RNet, build, parameter_count
 
+torch.set_num_threads(1)  # the CI machine has 2 shared cores: oversubscribing costs 3x
+
 
 @pytest.mark.parametrize(
     ("stage", "published"),

@@ -1,4 +1,4 @@
-"""Detection figures: recall/precision at IoU 0.5 and key-point error per point, on a rendered-layout folder."""
+"""Detection figures: recall/precision at IoU 0.5 and key-point error per point, rendered-folder reader."""
 
 from __future__ import annotations
 
@@ -30,7 +30,9 @@ class _Scripted:
 
 def test_recall_precision_and_per_point_errors() -> None:
     truth = Truth(np.array([28.0, 20.0, 72.0, 28.0]), KP)
-    good = Detection((28.0, 20.0, 72.0, 29.0), 0.99, KP + [[1.0, 0.0], [0, 2], [0, 0], [3, 4], [0, 0]])
+    good = Detection(
+        (28.0, 20.0, 72.0, 29.0), 0.99, KP + np.array([[1.0, 0.0], [0, 2], [0, 0], [3, 4], [0, 0]])
+    )
     wrong_place = Detection((200.0, 200.0, 240.0, 210.0), 0.95, KP)
     cascade = _Scripted([[wrong_place, good], [], [wrong_place]])
     image = np.zeros((64, 100), np.uint8)

@@ -10,6 +10,8 @@ from station.train.fit import TASK_WEIGHTS, FitConfig, fit, multitask_loss, spli
 from station.train.nets import PNet
 from station.train.samples import LABEL_LANDMARK, LABEL_NEG, LABEL_PART, LABEL_POS, SampleSet
 
+torch.set_num_threads(1)  # the CI machine has 2 shared cores: oversubscribing costs 3x
+
 
 def test_task_weights_are_the_papers() -> None:
     assert TASK_WEIGHTS == {"pnet": (1.0, 0.5, 0.5), "rnet": (1.0, 0.5, 0.5), "onet": (1.0, 0.5, 1.0)}
@@ -54,8 +56,8 @@ def _toy_set(n: int, seed: int) -> SampleSet:
 
 def test_fit_learns_a_separable_toy_task_with_sgd_and_the_schedule() -> None:
     torch.manual_seed(0)
-    train, val = split(_toy_set(640, 1), 0.1, seed=0)
-    assert len(train) == 576 and len(val) == 64
+    train, val = split(_toy_set(320, 1), 0.1, seed=0)
+    assert len(train) == 288 and len(val) == 32
     steps: list[int] = []
     result = fit(
         PNet(1),
@@ -67,4 +69,4 @@ def test_fit_learns_a_separable_toy_task_with_sgd_and_the_schedule() -> None:
     )
     assert [h.lr for h in result.history] == pytest.approx([0.01, 0.01, 0.001, 0.001])
     assert result.history[-1].val_cls_acc >= 0.95
-    assert steps[-1] == 4 * 9
+    assert steps[-1] == 4 * 5

@@ -62,7 +62,7 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
         seed=3,
         train_pairs=4,
         eval_pairs=0,
-        patches={"pnet": 280, "rnet": 140, "onet": 140},
+        patches={"pnet": 210, "rnet": 105, "onet": 70},
         epochs={"pnet": 1, "rnet": 1, "onet": 1},
         lr=0.01,
         threads=1,
