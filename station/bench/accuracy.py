@@ -70,14 +70,23 @@ def machine_info() -> dict[str, Any]:
     return {"cpu": model, "logical_cpus": os.cpu_count(), "threads": 1, **versions}
 
 
-def make_detector(model_dir: str | None, *, fallback_sigma_px: float, seed: int) -> tuple[Any, str]:
-    """The cascade from ``model_dir`` (or the shipped models); without models, the perturbed-truth stand-in.
+def make_detector(
+    model_dir: str | None, *, fallback_sigma_px: float, seed: int, stand_in: bool = False
+) -> tuple[Any, str]:
+    """The cascade from ``model_dir`` (or the shipped models); without models, or with ``stand_in``, the
+    perturbed-truth stand-in (true key points + ``fallback_sigma_px`` noise).
 
     Returns (detector, description). The stand-in is said so in every output: its figures show the
-    measurement stages, not the product.
+    measurement stages with an unbiased coarse stage, not the product.
     """
     from station.measure.mtcnn import Cascade, default_model_dir
 
+    if stand_in:
+        from station.bench.synthetic import PerturbedTruthDetector
+
+        return PerturbedTruthDetector(sigma_px=fallback_sigma_px, seed=seed), (
+            f"perturbed-truth(sigma={fallback_sigma_px} px; requested)"
+        )
     path = Path(model_dir) if model_dir else default_model_dir()
     if all((path / f"{n}.onnx").is_file() for n in ("pnet", "rnet", "onet")):
         return Cascade(path, intra_op_threads=1), f"mtcnn:{path}"
@@ -157,6 +166,7 @@ def run_accuracy(
     repeats: int = 3,
     repeat_sections: int = 5,
     fallback_sigma_px: float = 1.5,
+    stand_in: bool = False,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Render ``n`` sections (glues in turn), measure them with every method, and tabulate."""
@@ -192,7 +202,9 @@ def run_accuracy(
             estimated, estimate_info = estimate_stereo(seed)
     elif calibration != "true":
         raise ConfigError(f"--calibration must be 'true' or 'estimated', got {calibration!r}")
-    inner, detector_name = make_detector(model_dir, fallback_sigma_px=fallback_sigma_px, seed=seed)
+    inner, detector_name = make_detector(
+        model_dir, fallback_sigma_px=fallback_sigma_px, seed=seed, stand_in=stand_in
+    )
     detector = MemoDetector(inner)
     samples: list[_Sample] = []
     skipped = 0

@@ -28,6 +28,8 @@ def _accuracy(args: argparse.Namespace) -> int:
         model_dir=args.models,
         repeats=args.repeats,
         repeat_sections=args.repeat_sections,
+        fallback_sigma_px=args.stand_in if args.stand_in is not None else 1.5,
+        stand_in=args.stand_in is not None,
         progress=progress,
     )
     if args.json:
@@ -57,6 +59,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="with --calibration estimated: a stereo.yaml to use (default: calibrate from rendered boards)",
     )
     acc.add_argument("--models", default=None, help="cascade model folder (default: the shipped models)")
+    acc.add_argument(
+        "--stand-in",
+        type=float,
+        default=None,
+        metavar="SIGMA_PX",
+        help="use the perturbed-truth stand-in (true key points + SIGMA_PX noise) instead of the cascade",
+    )
     acc.add_argument("--repeats", type=int, default=3, help="re-renders per bead for repeatability")
     acc.add_argument("--repeat-sections", type=int, default=5, help="beads per glue for repeatability")
     acc.add_argument("--json", action="store_true", help="print one JSON document")

@@ -93,6 +93,7 @@ class PipelineSettings:
     min_stripe_points: int = 15
     mono_agree_px: float = 0.7  # a single-camera (ray x laser plane) point must land this near a centre
     one_sided: bool = True  # "ours": a bead found in one image only is searched for in the other's band
+    min_confidence: float = 0.1  # below this a section is reported as not measured ("low_confidence")
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -379,7 +380,9 @@ class BeadMeasurer:
                 settings=toe_cfg,
             )
         clock.lap("section")
-        unreliable = section is not None and any(f.endswith("_toe_not_found") for f in section.flags)
+        unreliable = section is not None and any(
+            f.endswith(("_toe_not_found", "_toe_in_unseeded_gap")) for f in section.flags
+        )
         if section is None or unreliable or not np.all(np.isfinite(section.keypoints_mm)):
             if section is not None:
                 flags += section.flags
@@ -414,14 +417,14 @@ class BeadMeasurer:
         self, box_px: tuple[float, float, float, float], from_side: str
     ) -> tuple[float, float, float, float] | None:
         """Where a box of one image can appear in the other: its corners' rays over the working depths
-        (0.7 to 1.4 times the depth where the optical axes pass closest), projected; clipped to the image."""
+        (0.85 to 1.2 times the depth where the optical axes pass closest), projected; clipped to the image."""
         rig = self.rig
         src, dst = rig.camera(from_side), rig.camera("right" if from_side == "left" else "left")
         x1, y1, x2, y2 = (float(v) for v in box_px)
         corners = np.array([[x1, y1], [x2, y1], [x1, y2], [x2, y2], [(x1 + x2) / 2, (y1 + y2) / 2]])
         rays = src.rays(corners)  # unit rays in the source camera frame
         depth = self._convergence_mm()
-        pts = np.concatenate([rays * (f * depth / rays[:, 2:3]) for f in (0.7, 1.0, 1.4)])
+        pts = np.concatenate([rays * (f * depth / rays[:, 2:3]) for f in (0.85, 1.0, 1.2)])
         if from_side == "right":  # source frame is the right camera: back to the left camera frame
             pts = (pts - rig.T) @ rig.R
         pl, pr = rig.project(pts)
@@ -493,6 +496,10 @@ class BeadMeasurer:
             return result
         clock.lap("metrics")
         serious = {
+            "apex_unseen",
+            "one_side_detected",
+            "left_stripe_unmatched",
+            "right_stripe_unmatched",
             "lr_disagreement",
             "left_toe_not_found",
             "right_toe_not_found",
@@ -510,6 +517,19 @@ class BeadMeasurer:
         result.profile_mm = profile
         result.flags = sorted(set(flags))
         result.confidence = float(np.clip(score * quality * penalty, 0.0, 1.0))
+        if result.confidence < self.settings.min_confidence:
+            # Too little agrees (one image, unmatched stripe, an unseen apex...): a section measured from
+            # that is more likely wrong than right, so it is reported as not measured, with its reasons.
+            result.detections["rejected"] = {
+                "width_mm": width,
+                "height_mm": height,
+                "confidence": result.confidence,
+            }
+            result.detected = False
+            result.width_mm = result.height_mm = result.area_mm2 = None
+            result.centre_mm = result.keypoints_cam_mm = result.profile_mm = None
+            result.keypoints_left_px = result.keypoints_right_px = None
+            result.flags = sorted({*result.flags, "low_confidence"})
         clock.total()
         return result
 

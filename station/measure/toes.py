@@ -31,6 +31,7 @@ class ToeSettings:
     band_low_fraction: float = 0.04  # ... or at this fraction of the bead height, whichever is higher
     band_high_fraction: float = 0.5
     blur_mm: float = 0.1  # image blur (stripe width + smoothing) in the section plane; the pipeline sets it
+    gap_toe: str = "seed"  # inside a gap: "seed" (the refined cascade point) or "flank" (extrapolation)
     gap_min_mm: float = 0.25  # a stretch without stripe longer than this (and 4 blurs) next to a toe is a gap
     exclusion_blurs: float = 1.5  # flank points nearer the toe than this many blurs are rounded by the blur
     min_side_mm: float = 0.4  # a substrate side shorter than this is "not visible"
@@ -281,7 +282,10 @@ def analyse_section(
                 flags.append(f"{side_name}_stripe_gap")
                 s_in, s_out = float(s_side[g]), float(s_side[g + 1])
                 lo_s, hi_s = min(s_in, s_out), max(s_in, s_out)
-                if seed_s is not None:
+                flank_inside = toe is not None and lo_s <= toe <= hi_s
+                if cfg.gap_toe == "flank" and flank_inside:
+                    pass  # the flank's extrapolation to the substrate, where it lands inside the gap
+                elif seed_s is not None:
                     d_i, b_i = (D, B) if outward < 0 else (E, C)
                     toe = float(np.clip(seed_s[d_i], lo_s, hi_s))
                     b_s = float(np.clip(seed_s[b_i], lo_s, hi_s))
@@ -289,8 +293,11 @@ def analyse_section(
                         b_pt = np.asarray(initial_keypoints_mm, dtype=np.float64)[b_i]
                         bead_end = b_pt - float((b_pt - origin) @ normal) * normal  # into the laser plane
                 else:
+                    # Unseeded (one image detected, or no detector): nothing places the toe inside the gap.
+                    # The flank's extrapolation or the gap's middle is reported, flagged as unreliable.
                     inside = toe is not None and lo_s <= toe <= hi_s
-                    toe = toe if inside else 0.5 * (s_in + s_out)  # unseeded: the flank, else the middle
+                    toe = toe if inside else 0.5 * (s_in + s_out)
+                    flags.append(f"{side_name}_toe_in_unseeded_gap")
                 break
         if toe is None:
             flags.append(f"{side_name}_toe_not_found")

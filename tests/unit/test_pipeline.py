@@ -190,5 +190,18 @@ def test_a_bead_found_in_one_image_is_searched_for_in_the_other(pairs) -> None: 
     assert abs(res.width_mm - pair.truth["width_mm"]) < 0.25
     assert abs(res.height_mm - pair.truth["height_mm"]) < 0.05
     # the paper's method needs both images: there it stays a miss
-    paper = measure_pair(pair.left, pair.right, pair.stereo, OneSided(pair), PipelineSettings(method="refined"))
+    paper = measure_pair(
+        pair.left, pair.right, pair.stereo, OneSided(pair), PipelineSettings(method="refined")
+    )
     assert not paper.detected and paper.flags == ["no_detection_right"]
+
+
+def test_a_section_below_the_confidence_floor_is_not_measured(pairs) -> None:  # type: ignore[no-untyped-def]
+    pair = pairs[0]
+    ok = measure_pair(pair.left, pair.right, pair.stereo, primed(pair))
+    assert ok.detected and 0.0 < ok.confidence < 1.0
+    strict = PipelineSettings(min_confidence=min(1.0, ok.confidence + 0.05))
+    res = measure_pair(pair.left, pair.right, pair.stereo, primed(pair), strict)
+    assert not res.detected and "low_confidence" in res.flags
+    assert res.width_mm is None and res.keypoints_cam_mm is None
+    assert res.detections["rejected"]["width_mm"] == pytest.approx(ok.width_mm)
