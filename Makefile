@@ -15,6 +15,9 @@ $(STAMP): requirements.lock pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check pip==26.3
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.lock
+	@# Test only: the original MTCNN face weights ship inside facenet-pytorch; its own pins (old torch,
+	@# torchvision) are not wanted, so it is installed without dependencies and kept out of the lock.
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps facenet-pytorch==2.6.0
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
@@ -35,7 +38,7 @@ test: lint
 # Refresh the pinned set from the current venv (after changing dependencies in pyproject.toml).
 lock: $(STAMP)
 	@{ echo "# Pinned set that CI installs: runtime + dev + train extras. Regenerate with 'make lock'."; \
-	  $(PY) -m pip freeze --exclude-editable | grep -v '^glue-station' | sed 's/^torch==2.13.0+cpu/torch==2.13.0/'; \
+	  $(PY) -m pip freeze --exclude-editable | grep -v -E '^(glue-station|facenet-pytorch)' | sed 's/^torch==2.13.0+cpu/torch==2.13.0/'; \
 	  $(PY) -m pip freeze --all | grep -E '^(setuptools|wheel)=='; } > requirements.lock
 
 clean:

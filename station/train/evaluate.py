@@ -2,7 +2,7 @@
 
 Numpy + OpenCV only (no torch), so ``station mtcnn eval`` and the benches can use it too. Works on
 in-memory (image, truth) items or on a folder in the renderer's dataset layout
-(``NNNNNN_left.png``, ``NNNNNN_right.png``, ``NNNNNN.json``).
+(``NNNN_L.png``, ``NNNN_R.png``, ``NNNN.json``; the older ``NNNNNN_left.png`` names too).
 """
 
 from __future__ import annotations
@@ -31,8 +31,10 @@ def iter_dataset(folder: Path) -> Iterator[tuple[str, np.ndarray, Truth]]:
         raise InputError(f"{folder}: no NNNNNN.json ground-truth files")
     for doc_path in docs:
         doc = json.loads(doc_path.read_text())
-        for side in ("left", "right"):
-            img_path = doc_path.with_name(f"{doc_path.stem}_{side}.png")
+        for side, short in (("left", "L"), ("right", "R")):
+            img_path = doc_path.with_name(f"{doc_path.stem}_{short}.png")
+            if not img_path.is_file():  # the older NNNNNN_left.png layout
+                img_path = doc_path.with_name(f"{doc_path.stem}_{side}.png")
             image = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
             if image is None:
                 raise InputError(f"cannot read image {img_path}")

@@ -59,10 +59,13 @@ def test_iter_dataset_reads_both_sides_in_the_renderer_layout(tmp_path: Path) ->
         "keypoints_right_px": (KP + 1).tolist(),
     }
     (tmp_path / "000000.json").write_text(json.dumps(doc))
-    for side in ("left", "right"):
+    for side in ("L", "R"):
         cv2.imwrite(str(tmp_path / f"000000_{side}.png"), np.full((8, 9), 7, np.uint8))
+    (tmp_path / "000001.json").write_text(json.dumps(doc))  # older layout beside it
+    for side in ("left", "right"):
+        cv2.imwrite(str(tmp_path / f"000001_{side}.png"), np.full((8, 9), 7, np.uint8))
     items = list(iter_dataset(tmp_path))
-    assert [name for name, _, _ in items] == ["000000_left", "000000_right"]
+    assert [name for name, _, _ in items] == ["000000_left", "000000_right", "000001_left", "000001_right"]
     assert items[1][1].shape == (8, 9)
     right = items[1][2]
     assert right.keypoints_px is not None and right.box_px is not None
