@@ -134,6 +134,8 @@ class SerialLink:
                 self._port.write(data)
             except (serial.SerialException, OSError) as exc:
                 self._pending.pop(seq, None)
+                if self._connected:  # the write saw the pulled cable before the reader did
+                    self.disconnects += 1
                 self._connected = False
                 raise CommError(f"write to {self.url} failed: {exc}", device=self.device) from exc
         done = pending.done.wait(timeout_s)
@@ -165,7 +167,9 @@ class SerialLink:
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 if not self._stop.is_set():
                     log.warning("%s disconnected: %s", self.url, exc)
-                    self.disconnects += 1
+                    with self._lock:
+                        if self._connected:  # not already counted by a failed write
+                            self.disconnects += 1
                     self._mark_down(f"{self.url} disconnected ({exc})")
                     self._release(port)
                 return

@@ -60,6 +60,11 @@ def _control(sim: URControllerSim, doc: dict) -> dict:
         return reply
 
 
+def _arm_pose(sim: URControllerSim) -> np.ndarray:
+    with sim.lock:
+        return sim.arm.tcp2base().copy()
+
+
 @pytest.mark.parametrize(
     ("kind", "expected"),
     [
@@ -79,6 +84,8 @@ def test_safety_stop_during_a_move_raises_device_and_latches(
     assert failures[0].code == ErrorCode.DEVICE and failures[0].device == "robot"
     assert robot.safety_state() == expected
     assert _wait_for(lambda: not ur_sim.arm.moving, 1.0)
+    # the published pose trails the arm's state by a cycle (more on a loaded machine): let it catch up
+    assert _wait_for(lambda: np.allclose(ur_sim.tcp2base_now(), _arm_pose(ur_sim), atol=1e-9), 1.0)
     # latched: the driver refuses to move, and the arm does not move by itself
     pose = ur_sim.tcp2base_now()
     with pytest.raises(DeviceError):
