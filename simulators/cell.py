@@ -1,7 +1,9 @@
 """The whole simulated cell in one process: UR controller, laser/IO board, virtual stereo camera, the world.
 
 ``python -m simulators.cell --config configs/sim-cell/cell.yaml`` reads the cell config's ``simulator``
-section for the world file (``--world``, default ``world.yaml`` beside the config) and starts:
+section for the world file (``--world``, default ``world.yaml`` beside the config: ``parts``, calibration
+``boards``, and under ``cell`` the start pose, an optional fixed ``ambient_fullwell`` and ``robot_error``)
+and starts:
 
 - the UR controller simulator on a free 127.0.x.y address (its RTDE, dashboard and script ports are fixed,
   so each cell gets its own loopback address);
@@ -35,7 +37,17 @@ from typing import Any
 import numpy as np
 import yaml
 
-from simulators.world import ArcSegment, Bead, Defect, LineSegment, Part, Seam, Substrate, World
+from simulators.world import (
+    ArcSegment,
+    Bead,
+    CalibrationBoard,
+    Defect,
+    LineSegment,
+    Part,
+    Seam,
+    Substrate,
+    World,
+)
 from station.errors import ConfigError
 from station.geometry import FloatArray, pose_to_matrix
 
@@ -83,6 +95,12 @@ def build_part(doc: dict[str, Any]) -> Part:
     )
 
 
+def build_board(doc: dict[str, Any]) -> CalibrationBoard:
+    """A calibration board from a world file's ``boards:`` entry (``board2base``: UR pose, mm + rotvec)."""
+    fields = {k: v for k, v in doc.items() if k != "board2base"}
+    return CalibrationBoard(**fields, board2base=pose_to_matrix(doc["board2base"]))
+
+
 def load_world(path: Path) -> tuple[World, dict[str, Any]]:
     try:
         doc = yaml.safe_load(path.read_text(encoding="utf-8"))
@@ -94,7 +112,57 @@ def load_world(path: Path) -> tuple[World, dict[str, Any]]:
         parts = tuple(build_part(p) for p in doc.get("parts", []))
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"{path}: field 'parts': {type(exc).__name__}: {exc}") from exc
-    return World(parts=parts), doc
+    try:
+        boards = tuple(build_board(b) for b in doc.get("boards") or [])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"{path}: field 'boards': {type(exc).__name__}: {exc}") from exc
+    return World(parts=parts, boards=boards), doc
+
+
+def cell_renderer(world: World, rig: Any, seed: int, ambient_fullwell: float | None = None) -> Any:
+    """The optics renderer; with ``ambient_fullwell`` the scene light is fixed at that level (a calibration
+    lamp: boards imaged with the laser off need steady light, not the random ambient of the glue scenes)."""
+    from simulators.camera.renderers import optics_renderer
+
+    if ambient_fullwell is None:
+        return optics_renderer(world, rig, seed)
+    from simulators.optics import render_pair_at
+
+    rng = np.random.default_rng(seed)
+    level = float(ambient_fullwell)
+
+    def render(cam2base: FloatArray, laser_on: bool = True) -> Any:
+        return render_pair_at(world, cam2base, rig, rng, laser_on=laser_on, ambient_fullwell=level)
+
+    return render
+
+
+class PoseError:
+    """The arm's absolute-accuracy error: where the tool really is, given where the controller says it is.
+
+    A smooth, deterministic function of the reported TCP position (sinusoids of wavelength ``wavelength_mm``
+    with random directions and phases, RMS about ``translation_mm`` / ``rotation_deg`` per axis), so the error
+    holds still while the arm rests and differs from pose to pose, as a real arm's kinematic error does.
+    """
+
+    def __init__(
+        self, translation_mm: float, rotation_deg: float, wavelength_mm: float = 150.0, seed: int = 0
+    ) -> None:
+        rng = np.random.default_rng(seed)
+        self.translation_mm = float(translation_mm)
+        self.rotation_rad = float(np.radians(rotation_deg))
+        self.k_per_mm = rng.normal(size=(6, 3))
+        self.k_per_mm *= (2.0 * np.pi / float(wavelength_mm)) / np.linalg.norm(self.k_per_mm, axis=1)[:, None]
+        self.phase_rad = rng.uniform(0.0, 2.0 * np.pi, 6)
+
+    def true_tcp2base(self, reported_tcp2base: FloatArray) -> FloatArray:
+        from station.geometry import make_transform
+
+        p = np.asarray(reported_tcp2base, dtype=np.float64)[:3, 3]
+        wave = np.sqrt(2.0) * np.sin(self.k_per_mm @ p + self.phase_rad)  # RMS 1 over positions
+        err = make_transform(wave[3:] * self.rotation_rad, wave[:3] * self.translation_mm)
+        out: FloatArray = np.asarray(reported_tcp2base, dtype=np.float64) @ err
+        return out
 
 
 # ---------------------------------------------------------------------------------------------- the cell
@@ -114,8 +182,9 @@ class SimulatedCell:
         seed: int = 0,
         ur_host: str | None = None,
         render_delay_s: float = 0.0,
+        ambient_fullwell: float | None = None,
+        pose_error: PoseError | None = None,
     ) -> None:
-        from simulators.camera.renderers import optics_renderer
         from simulators.camera.server import VirtualStereoCameraServer
         from simulators.io_board import IOBoardEmulator
         from simulators.optics import build_rig, load_rig_spec
@@ -128,9 +197,11 @@ class SimulatedCell:
             SimConfig(host=host, model=robot_model, q0_rad=None if q0_rad is None else tuple(q0_rad))
         )
         self.board = IOBoardEmulator("socket://127.0.0.1:0", watchdog_ms=watchdog_ms)
+        self.ambient_fullwell = ambient_fullwell
+        self.pose_error = pose_error
         self.camera = VirtualStereoCameraServer(
-            self.ur.tcp2base_now,
-            optics_renderer(world, self.rig, seed),
+            self._true_tcp2base,
+            cell_renderer(world, self.rig, seed, ambient_fullwell),
             cam2tcp=self.rig.cam2tcp,
             laser_source=lambda: self.board.last_trigger_power_pct > 0,
             host="127.0.0.1",
@@ -141,6 +212,11 @@ class SimulatedCell:
         self._control: socket.socket | None = None
         self._threads: list[threading.Thread] = []
         self._stopping = threading.Event()
+
+    def _true_tcp2base(self) -> FloatArray:
+        """Where the camera really is: the controller's pose, plus the arm's error when the world sets one."""
+        reported = self.ur.tcp2base_now()
+        return reported if self.pose_error is None else self.pose_error.true_tcp2base(reported)
 
     def start(self) -> dict[str, Any]:
         self.ur.start()
@@ -321,6 +397,10 @@ def cell_from_config(config_path: Path, world_path: Path | None = None, **overri
     rig_path = None if rig is None else (Path(rig) if Path(rig).is_absolute() else world_file.parent / rig)
     robot_model = str(((cfg or {}).get("robot") or {}).get("model", "ur5e"))
     sim = doc.get("cell") or {}
+    try:
+        pose_error = PoseError(**sim["robot_error"]) if sim.get("robot_error") else None
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{world_file}: field 'cell.robot_error': {exc}") from exc
     return SimulatedCell(
         world,
         rig_path=rig_path,
@@ -328,6 +408,8 @@ def cell_from_config(config_path: Path, world_path: Path | None = None, **overri
         q0_rad=sim.get("q0_rad"),
         watchdog_ms=int(sim.get("watchdog_ms", 500)),
         seed=int(doc.get("seed", 0)),
+        ambient_fullwell=None if sim.get("ambient_fullwell") is None else float(sim["ambient_fullwell"]),
+        pose_error=pose_error,
         **overrides,
     )
 
@@ -355,9 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cell = cell_from_config(Path(args.config), Path(args.world) if args.world else None, **overrides)
         if args.seed is not None:
-            from simulators.camera.renderers import optics_renderer
-
-            cell.camera.render = optics_renderer(cell.world, cell.rig, args.seed)
+            cell.camera.render = cell_renderer(cell.world, cell.rig, args.seed, cell.ambient_fullwell)
         ready = cell.start()
     except (ConfigError, OSError, ValueError) as exc:
         print(f"simulated cell: {exc}", file=sys.stderr)

@@ -147,8 +147,15 @@ def _points_in_view(
         px = rng.uniform([100, 100], [1180, 924], (4 * n, 2))
         rays = rig.left.pixels_to_normalized(px)
         pts = np.column_stack([rays * z[:, None], z])
-        _, pr = rig.project(pts)
-        ok = rig.right.contains(pr, margin_px=20) & (transform_points(rig.cam2cam_r, pts)[:, 2] > 50)
+        pl, pr = rig.project(pts)
+        in_right = transform_points(rig.cam2cam_r, pts)
+        ok = rig.right.contains(pr, margin_px=20) & (in_right[:, 2] > 50)
+        # A strong barrel model folds back beyond its monotonic radius: pixels beyond the lens's image
+        # circle have no preimage, and points far outside the view land inside the image again. No lens
+        # images there; keep only points that project and undistort consistently in both cameras.
+        ok &= np.linalg.norm(pl - px, axis=1) < 1e-6
+        true_normalized = in_right[:, :2] / in_right[:, 2:3]
+        ok &= np.linalg.norm(rig.right.pixels_to_normalized(pr) - true_normalized, axis=1) < 1e-9
         out.extend(pts[ok])
     assert len(out) >= n, f"rig has too small a common field of view: {len(out)} of {n} points"
     return np.asarray(out[:n])
