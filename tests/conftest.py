@@ -2,10 +2,19 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from station.geometry import PinholeCamera, StereoRig, make_transform
+
+# CI runs the property tests on a fixed, reproducible set of examples (a red CI must mean a change broke
+# something, not that a new random example turned up); HYPOTHESIS_PROFILE=explore draws new ones.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.register_profile("explore", max_examples=500)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def converging_rig(

@@ -135,7 +135,8 @@ def test_all_eight_solutions_in_the_middle_of_the_workspace(name: str) -> None:
 @given(q=st.lists(st.floats(-6.0, 6.0), min_size=6, max_size=6).map(np.array))
 def test_q_near_gives_the_nearest_solution_first(name: str, q: np.ndarray) -> None:
     m = get_model(name)
-    assume(abs(math.sin(q[4])) > 1e-3)
+    assume(abs(math.sin(q[4])) > 1e-3)  # wrist singularity: q4 and q6 are not separable
+    assume(abs(math.sin(q[2])) > 1e-3)  # elbow stretched: the elbow-up and -down branches coincide
     sols = inverse(m, forward(m, q), q_near_rad=q)
     # joints beyond +-pi come back in the same turn as q_near, not wrapped
     np.testing.assert_allclose(sols[0], q, atol=1e-6)
