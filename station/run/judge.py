@@ -20,6 +20,8 @@ from station.run.measure import MeasureOutcome
 from station.run.plan import PlannedSection
 
 OK, NOK, NOT_MEASURED = "OK", "NOK", "NOT_MEASURED"
+# Pipeline flags meaning "a bead was seen but not measured reliably" (station.measure.pipeline).
+UNCERTAIN_FLAGS = frozenset({"low_confidence", "measurement_failed"})
 DEFECT_KINDS = ("gap", "thin", "excess", "offset", "unexpected_bead", "not_measured")
 
 
@@ -58,6 +60,17 @@ def judge_section(
         return SectionResult("not_measured", NOT_MEASURED, failures=[fail], flags=["no_frames"])
     flags = list(outcome.flags)
     confident = outcome.confidence >= spec.measure.min_confidence
+    if not outcome.detected and UNCERTAIN_FLAGS & set(flags):
+        # A bead was found but its measurement was refused (too little agreed) or failed: that is an
+        # unknown, not a gap. It is revisited at the end of the run and never reported as a defect.
+        fail = {
+            "metric": "measure",
+            "kind": "not_measured",
+            "reason": ", ".join(sorted(UNCERTAIN_FLAGS & set(flags))),
+        }
+        return SectionResult(
+            "not_measured", NOT_MEASURED, confidence=outcome.confidence, failures=[fail], flags=flags
+        )
     if not outcome.detected or outcome.keypoints_cam_mm is None:
         if spec.bead_expected:
             fail = {"metric": "bead", "kind": "gap", "reason": "no bead where the recipe expects one"}

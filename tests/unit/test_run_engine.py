@@ -561,3 +561,39 @@ def test_deferred_fetch_moves_on_after_the_exposure_and_loses_only_the_missing_p
     assert sum(1 for r in summary.sections if r["verdict"] == "OK") == 20
     assert len(h.board.triggers) == 21  # no re-trigger: the arm had already left
     assert np.allclose(by_id["s1:010"]["data"]["centre_base_mm"], by_id["s1:010"]["data"]["nominal_base_mm"])
+
+
+def test_a_refused_low_confidence_measurement_is_not_a_gap_and_is_revisited(h: Harness) -> None:
+    """The pipeline refuses a bead it saw but could not measure reliably (``low_confidence``): an
+    unknown, revisited at the end, never reported as a missing bead."""
+
+    def doubtful_once(pair: FramePair) -> MeasureOutcome:
+        if pair.trigger_id == 4:
+            return MeasureOutcome(
+                detected=False, confidence=0.01, flags=("low_confidence", "lr_disagreement")
+            )
+        return truth_measurer(pair)
+
+    h.measurer = doubtful_once
+    first: list[dict[str, Any]] = []
+    engine = h.engine()
+    engine._on_event = lambda k, p: first.append(p) if k == "section" and p["status"] != "measured" else None
+    summary = engine.run()
+    assert [(r["section_id"], r["status"]) for r in first] == [("s1:003", "not_measured")]
+    again = next(r for r in summary.sections if r["section_id"] == "s1:003")
+    assert again["status"] == "measured" and "revisited" in again["flags"]
+    assert summary.verdict == "OK" and not [d for d in summary.defects if d["kind"] == "gap"]
+
+
+def test_no_detection_at_all_is_still_a_gap(h: Harness) -> None:
+    def nothing_once(pair: FramePair) -> MeasureOutcome:
+        if pair.trigger_id == 4:
+            return MeasureOutcome(
+                detected=False, confidence=0.0, flags=("no_detection_left", "no_detection_right")
+            )
+        return truth_measurer(pair)
+
+    h.measurer = nothing_once
+    summary = h.run()
+    assert summary.verdict == "NOK"
+    assert [d["kind"] for d in summary.defects] == ["gap"]
