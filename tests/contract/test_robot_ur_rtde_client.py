@@ -145,7 +145,15 @@ upper = flags.FLAG_UPLOAD_SCRIPT | flags.FLAG_UPPER_RANGE_REGISTERS
 c = rtde_control.RTDEControlInterface(host, 125.0, upper)
 r = rtde_receive.RTDEReceiveInterface(host, 125.0, [], False, True)
 q = r.getActualQ(); q2 = list(q); q2[5] += 0.2
-print(json.dumps({"moveJ": c.moveJ(q2, 1.0, 2.0), "q": r.getActualQ(), "target": q2}), flush=True)
+ok = c.moveJ(q2, 1.0, 2.0)
+# the receive stream may deliver the final state a few cycles after moveJ returns (a loaded machine)
+import time
+deadline = time.monotonic() + 2.0
+qa = r.getActualQ()
+while max(abs(a - b) for a, b in zip(qa, q2)) > 1e-6 and time.monotonic() < deadline:
+    time.sleep(0.01)
+    qa = r.getActualQ()
+print(json.dumps({"moveJ": ok, "q": qa, "target": q2}), flush=True)
 second = None
 try:
     rtde_control.RTDEControlInterface(host, 125.0)

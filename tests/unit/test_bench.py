@@ -47,7 +47,6 @@ def test_tabulate_computes_mae_mre_mt_and_grr() -> None:
 
 
 def test_tiny_bench_run_renders_measures_and_formats() -> None:
-    pytest.importorskip("simulators.optics")
     doc = run_accuracy(2, 5, glues=("white",), methods=("ours", "cascade"), repeats=2, repeat_sections=1)
     assert doc["n_measured_sections"] + doc["n_skipped_no_complete_section"] == 2
     assert doc["machine"]["logical_cpus"] >= 1
@@ -76,7 +75,6 @@ def test_cli_verb_has_help(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_cli_reports_a_bad_model_dir(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]
-    pytest.importorskip("simulators.optics")
     code = main(["bench", "accuracy", "--n", "1", "--models", str(tmp_path), "--quiet", "--json"])
     assert code == 2
     assert "pnet.onnx" in capsys.readouterr().err

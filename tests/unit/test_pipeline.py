@@ -164,7 +164,8 @@ def test_unknown_method_is_refused() -> None:
 
 
 def test_rendered_pair_from_the_optics_simulator() -> None:
-    optics = pytest.importorskip("simulators.optics")
+    from simulators import optics
+
     pair = optics.render_random_section(5, glue="white", bead_present=True)
     if pair.truth["width_mm"] is None:
         pytest.fail("the renderer gave no complete section for this seed; pick another")
