@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from simulators.control_port import serve_json_lines
 from simulators.world import (
     ArcSegment,
     Bead,
@@ -344,24 +345,8 @@ class SimulatedCell:
             ).start()
 
     def _serve(self, conn: socket.socket) -> None:
-        conn.settimeout(0.5)
-        buf = b""
         with conn:
-            while not self._stopping.is_set():
-                try:
-                    data = conn.recv(65536)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    return
-                if not data:
-                    return
-                buf += data
-                while b"\n" in buf:
-                    raw, buf = buf.split(b"\n", 1)
-                    if raw.strip():
-                        reply = self.control_request(raw.decode("utf-8", errors="replace"))
-                        conn.sendall((json.dumps(reply) + "\n").encode("utf-8"))
+            serve_json_lines(conn, self.control_request, self._stopping.is_set, poll_s=0.5)
 
 
 def control(url: str, request: dict[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:

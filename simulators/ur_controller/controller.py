@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from simulators.control_port import serve_json_lines
 from simulators.ur_controller.arm import Arm, matrix_to_pose_m
 from simulators.ur_controller.dashboard import DashboardConnection, dashboard_answer
 from simulators.ur_controller.emulator import ScriptEmulator
@@ -597,23 +598,7 @@ class URControllerSim:
             self.forget_connection(conn)
 
     def _serve_control(self, sock: socket.socket) -> None:
-        sock.settimeout(0.2)
-        buf = b""
-        while not self.stopping:
-            try:
-                data = sock.recv(4096)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            if not data:
-                return
-            buf += data
-            while b"\n" in buf:
-                raw, buf = buf.split(b"\n", 1)
-                if raw.strip():
-                    reply = self.control_request(raw.decode("utf-8", errors="replace"))
-                    sock.sendall((json.dumps(reply) + "\n").encode("utf-8"))
+        serve_json_lines(sock, self.control_request, lambda: self.stopping)
 
     def control_request(self, line: str) -> dict[str, Any]:
         """One JSON-lines control request: ``{"inject": KIND, ...}`` or ``{"query": "state"}``."""
