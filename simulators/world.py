@@ -172,10 +172,38 @@ class Seam:
             start += seg.length_mm
         return out
 
-    def closest(self, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Arclength s (mm) of the closest seam point and signed lateral distance d (mm, + to the left)."""
+    def segment_plan(self, x: FloatArray, y: FloatArray, radius_mm: FloatArray) -> SegmentPlan:
+        """Which segment is the closest one for every point within ``radius_mm`` of each (x, y) (1-D).
+
+        A ray march evaluates the height field many times inside a short bracket per ray; where one segment
+        is provably the strict closest over the whole bracket (its distance plus the radius stays below every
+        other segment's distance minus the radius, distances being 1-Lipschitz), ``closest(..., plan=)``
+        evaluates only that segment: the same numbers as the full search, without its per-segment overhead.
+        """
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        y = np.asarray(y, dtype=np.float64).reshape(-1)
+        n = len(self.segments)
+        if n == 1:
+            return SegmentPlan.from_index(np.zeros(len(x), dtype=np.int64))
+        dist = np.stack([_segment_closest(seg, b[0], x, y)[0] for seg, b in zip(self.segments, self._bounds)])
+        part = np.partition(dist, 1, axis=0)
+        k = np.argmin(dist, axis=0)
+        # margin far above the rounding of the distances (~1e-13 mm) and of the bracket's points
+        sure = part[0] + 2.0 * np.asarray(radius_mm).reshape(-1) + PLAN_MARGIN_MM < part[1]
+        return SegmentPlan.from_index(np.where(sure, k, -1))
+
+    def closest(
+        self, x: FloatArray, y: FloatArray, plan: SegmentPlan | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """Arclength s (mm) of the closest seam point and signed lateral distance d (mm, + to the left).
+
+        ``plan`` (``segment_plan``, one entry per row of x and y) names, per row, the segment known to be the
+        closest; rows without one (-1) take the full search. Results are the same with or without it.
+        """
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
+        if plan is not None and len(self.segments) > 1:
+            return self._closest_planned(x, y, plan)
         if len(self.segments) == 1:
             _, s, d = _segment_closest(self.segments[0], 0.0, x, y)
             return s, d
@@ -212,6 +240,50 @@ class Seam:
         return best_s, best_d
 
 
+    def _closest_planned(self, x: FloatArray, y: FloatArray, plan: SegmentPlan) -> tuple[FloatArray, FloatArray]:
+        if len(plan.groups) == 1 and plan.groups[0][1] is None:
+            k = plan.groups[0][0]
+            if k >= 0:
+                _, s, d = _segment_closest(self.segments[k], self._bounds[k][0], x, y)
+                return s, d
+            return self.closest(x, y)
+        s_out = np.empty(x.shape)
+        d_out = np.empty(x.shape)
+        for k, rows in plan.groups:
+            xr, yr = x[rows], y[rows]
+            if k >= 0:
+                _, s_k, d_k = _segment_closest(self.segments[k], self._bounds[k][0], xr, yr)
+            else:
+                s_k, d_k = self.closest(xr, yr)
+            s_out[rows] = s_k
+            d_out[rows] = d_k
+        return s_out, d_out
+
+
+PLAN_MARGIN_MM = 1e-6
+
+
+@dataclass(frozen=True)
+class SegmentPlan:
+    """Per row of a batch of points: the seam segment known to be the closest (-1: unknown), grouped."""
+
+    index: NDArray[np.int64]
+    groups: tuple[tuple[int, NDArray[np.intp] | None], ...]  # (segment, rows); rows None = every row
+
+    @staticmethod
+    def from_index(index: NDArray[np.int64]) -> SegmentPlan:
+        ks = np.unique(index)
+        if len(ks) <= 1:
+            return SegmentPlan(index, ((int(ks[0]) if len(ks) else -1, None),))
+        return SegmentPlan(index, tuple((int(k), np.flatnonzero(index == k)) for k in ks))
+
+    def take(self, rows: NDArray[np.intp]) -> SegmentPlan:
+        """The plan of a subset (or a repetition) of the rows."""
+        if len(self.groups) == 1:  # one group covers every row
+            return SegmentPlan(self.index[rows], self.groups)
+        return SegmentPlan.from_index(self.index[rows])
+
+
 def _hypot(a: FloatArray, b: FloatArray) -> FloatArray:
     """sqrt(a^2 + b^2): about 3x faster than np.hypot, which guards against overflow mm never reach."""
     out: FloatArray = np.sqrt(a * a + b * b)
@@ -236,9 +308,11 @@ def _segment_closest(
         dist = np.sqrt(cross * cross + beyond * beyond)
         lateral = np.copysign(dist, cross + 0.0)  # + 0.0 makes -0.0 positive: cross >= 0 counts as left
         return dist, start + proj, lateral
+    shape = np.shape(x)
     cxy = seg.center_xy
     r = seg.radius_mm
-    px, py = x - cxy[0], y - cxy[1]
+    # Flat arrays: the beyond-the-end fix-up below indexes by flat position.
+    px, py = np.ravel(x) - cxy[0], np.ravel(y) - cxy[1]
     rho = _hypot(px, py)
     sign = 1.0 if seg.sweep_rad >= 0 else -1.0
     sweep = abs(seg.sweep_rad)
@@ -263,7 +337,7 @@ def _segment_closest(
         dist[over] = d_end
         lateral[over] = np.where((rho[over] < r) == (sign > 0), d_end, -d_end)
         rel[over] = rel_c
-    return dist, start + r * rel, lateral
+    return dist.reshape(shape), (start + r * rel).reshape(shape), lateral.reshape(shape)
 
 
 # --------------------------------------------------------------------------------------------------- bead
@@ -526,11 +600,11 @@ class Part:
     def __post_init__(self) -> None:
         object.__setattr__(self, "part2base", np.asarray(self.part2base, dtype=np.float64).reshape(4, 4))
 
-    def bead_thickness(self, x: FloatArray, y: FloatArray) -> FloatArray:
-        """Glue thickness (mm, along part z): the bead and any stray blobs."""
+    def bead_thickness(self, x: FloatArray, y: FloatArray, plan: SegmentPlan | None = None) -> FloatArray:
+        """Glue thickness (mm, along part z): the bead and any stray blobs (``plan``: see ``Seam.closest``)."""
         out = np.zeros(np.shape(x))
         if self.bead is not None:
-            s, d = self.seam.closest(x, y)
+            s, d = self.seam.closest(x, y, plan)
             near = np.abs(d) < self.bead.max_reach_mm()
             if np.all(near):
                 out = self.bead.thickness(s, d, self.seam.length_mm)
@@ -541,14 +615,18 @@ class Part:
         return out
 
     def glue_thickness_and_edge(
-        self, x: FloatArray, y: FloatArray, profile_step_mm: float | None = None
+        self,
+        x: FloatArray,
+        y: FloatArray,
+        profile_step_mm: float | None = None,
+        plan: SegmentPlan | None = None,
     ) -> tuple[FloatArray, FloatArray]:
         """``bead_thickness`` and ``glue_edge_mm`` at the same points, sharing one closest-point search
-        (``profile_step_mm``: see ``Bead.profile_interpolated``)."""
+        (``profile_step_mm``: see ``Bead.profile_interpolated``; ``plan``: see ``Seam.closest``)."""
         thick = np.zeros(np.shape(x))
         edge = np.full(np.shape(x), -np.inf)
         if self.bead is not None:
-            s, d = self.seam.closest(x, y)
+            s, d = self.seam.closest(x, y, plan)
             thick, edge = self.bead.thickness_and_edge(s, d, self.seam.length_mm, profile_step_mm)
         for blob in self.blobs:
             thick = np.maximum(thick, blob.thickness(x, y))
@@ -576,9 +654,11 @@ class Part:
             out = np.minimum(out, dist)
         return out
 
-    def surface_z(self, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """(surface z, bead thickness) at part (x, y): substrate plus bead."""
-        b = self.bead_thickness(x, y)
+    def surface_z(
+        self, x: FloatArray, y: FloatArray, plan: SegmentPlan | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """(surface z, bead thickness) at part (x, y): substrate plus bead (``plan``: see ``Seam.closest``)."""
+        b = self.bead_thickness(x, y, plan)
         return self.substrate.height_mm(x, y) + b, b
 
     def max_bead_height_mm(self) -> float:
@@ -599,10 +679,13 @@ class Part:
         near = self.material_margin_mm(x, y) < 2 * step_mm
         if np.any(near):
             xn, yn = x[near], y[near]
-            zx1, _ = self.surface_z(xn + step_mm, yn)
-            zx0, _ = self.surface_z(xn - step_mm, yn)
-            zy1, _ = self.surface_z(xn, yn + step_mm)
-            zy0, _ = self.surface_z(xn, yn - step_mm)
+            plan = None
+            if self.bead is not None and len(self.seam.segments) > 1:
+                plan = self.seam.segment_plan(xn, yn, np.full(xn.size, 1.5 * step_mm))
+            zx1, _ = self.surface_z(xn + step_mm, yn, plan)
+            zx0, _ = self.surface_z(xn - step_mm, yn, plan)
+            zy1, _ = self.surface_z(xn, yn + step_mm, plan)
+            zy0, _ = self.surface_z(xn, yn - step_mm, plan)
             gx[near] = (zx1 - zx0) / (2 * step_mm)
             gy[near] = (zy1 - zy0) / (2 * step_mm)
         n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)

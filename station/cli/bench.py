@@ -39,6 +39,68 @@ def _accuracy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _speed(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from station.bench import speed
+
+    verb = args.bench_verb
+    if verb == "render":
+        doc = speed.bench_render(args.count, args.seed)
+    elif verb == "cascade":
+        doc = speed.bench_cascade(args.count, args.seed, args.models)
+    elif verb == "io":
+        doc = {**speed.bench_serial(args.count), **{"bench": "io"}}
+        doc["trigger"] = speed.bench_trigger_to_pair(args.pairs, args.seed)["trigger_to_pair"]
+    else:
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="bench-run-") as tmp:
+            out = Path(args.out) if args.out else Path(tmp)
+            doc = speed.bench_run(Path(args.recipe), Path(args.config), out)
+    if args.json:
+        emit_json(doc)
+    else:
+        _print_speed(doc)
+    return 0
+
+
+def _print_speed(doc: dict[str, object], indent: str = "") -> None:
+    for key, value in doc.items():
+        if isinstance(value, dict):
+            print(f"{indent}{key}:")
+            _print_speed(value, indent + "  ")
+        else:
+            print(f"{indent}{key}: {value}")
+
+
+def _speed_parsers(verbs: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    render = verbs.add_parser("render", help="ms per rendered stereo pair, every optical effect, one core")
+    render.add_argument("--count", type=int, default=20)
+    render.add_argument("--seed", type=int, default=424242)
+    cascade = verbs.add_parser(
+        "cascade", help="MTCNN cascade per 1280 x 1024 image and per stage, one thread"
+    )
+    cascade.add_argument("--count", type=int, default=20, help="rendered pairs (both images are timed)")
+    cascade.add_argument("--seed", type=int, default=515151)
+    cascade.add_argument("--models", default=None, help="model folder (default: the shipped models)")
+    io = verbs.add_parser(
+        "io", help="serial round trip (pty, socket://) and trigger-to-frame-pair through the virtual camera"
+    )
+    io.add_argument("--count", type=int, default=500, help="round trips per transport")
+    io.add_argument("--pairs", type=int, default=20, help="triggers through the virtual camera")
+    io.add_argument("--seed", type=int, default=7)
+    run = verbs.add_parser(
+        "run", help="a recipe in the simulated cell against its pure motion and settle time"
+    )
+    run.add_argument("--recipe", default="recipes/demo-panel.yaml")
+    run.add_argument("--config", default="configs/sim-cell/cell.yaml")
+    run.add_argument("--out", default=None, help="keep the run data here (default: a temp folder)")
+    for parser in (render, cascade, io, run):
+        parser.add_argument("--json", action="store_true", help="print one JSON document")
+        parser.set_defaults(handler=_speed)
+
+
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("bench", help="accuracy and speed benchmarks of the measurement (rendered data)")
     verbs = p.add_subparsers(dest="bench_verb", metavar="BENCH", required=True)
@@ -71,3 +133,4 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     acc.add_argument("--json", action="store_true", help="print one JSON document")
     acc.add_argument("--quiet", action="store_true", help="no progress on stderr")
     acc.set_defaults(handler=_accuracy)
+    _speed_parsers(verbs)

@@ -1,8 +1,9 @@
 """Detection quality of a cascade on rendered pairs: recall/precision at IoU 0.5, key-point error per point.
 
 Numpy + OpenCV only (no torch), so ``station mtcnn eval`` and the benches can use it too. Works on
-in-memory (image, truth) items or on a folder in the renderer's dataset layout
-(``NNNN_L.png``, ``NNNN_R.png``, ``NNNN.json``; the older ``NNNNNN_left.png`` names too).
+in-memory (image, truth) items or on a folder in the renderer's dataset layout written by
+``station sim render`` (``NNNN_L.png``, ``NNNN_R.png``, ``NNNN.json``, any number of digits; the older
+``NNNNNN_left.png`` names too).
 """
 
 from __future__ import annotations
@@ -16,29 +17,83 @@ from typing import Any
 import cv2
 import numpy as np
 
-from station.errors import InputError
+from station.errors import FileFieldError, InputError
 from station.measure.mtcnn import Cascade, Detection
 from station.train.samples import Truth, iou
 
 POINT_NAMES = ("A", "B", "C", "D", "E")
 MATCH_IOU = 0.5
+SIDES = (("left", "L"), ("right", "R"))
+LAYOUT = "a folder written by `station sim render` (NNNN_L.png, NNNN_R.png and NNNN.json per pair)"
 
 
-def iter_dataset(folder: Path) -> Iterator[tuple[str, np.ndarray, Truth]]:
-    """(name, image, truth) for both sides of every pair in a rendered dataset folder."""
-    docs = sorted(folder.glob("[0-9]*.json"))
+def dataset_pairs(folder: Path | str) -> list[Path]:
+    """The ground-truth files of a rendered dataset folder in index order; refuses a missing/empty folder."""
+    root = Path(folder)
+    if not root.is_dir():
+        raise InputError(f"{root}: no such folder (expected {LAYOUT})")
+    docs = sorted((p for p in root.glob("*.json") if p.stem.isdigit()), key=lambda p: (int(p.stem), p.name))
     if not docs:
-        raise InputError(f"{folder}: no NNNNNN.json ground-truth files")
+        raise InputError(f"{root}: no NNNN.json ground-truth files (expected {LAYOUT})")
+    return docs
+
+
+def _read_truth(doc_path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(doc_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise InputError(f"{doc_path}: cannot read the ground truth JSON ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise FileFieldError(str(doc_path), "<top level>", "a JSON object (DESIGN.md 6 ground truth)")
+    return doc
+
+
+def _side_truth(doc_path: Path, doc: dict[str, Any], side: str) -> Truth:
+    if not doc.get("bead_present", True):
+        return Truth(None, None)
+    for field, shape in ((f"bbox_{side}_px", (4,)), (f"keypoints_{side}_px", (5, 2))):
+        try:
+            ok = np.asarray(doc[field], dtype=np.float64).shape == shape
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            expected = "[x1, y1, x2, y2] pixels" if len(shape) == 1 else "5 x 2 pixels (A..E)"
+            raise FileFieldError(str(doc_path), field, f"{expected} when bead_present is true")
+    return Truth.from_json(doc, side)
+
+
+def _side_image(doc_path: Path, side: str, short: str) -> np.ndarray:
+    path = doc_path.with_name(f"{doc_path.stem}_{short}.png")
+    if not path.is_file():  # the older NNNNNN_left.png layout
+        older = doc_path.with_name(f"{doc_path.stem}_{side}.png")
+        if not older.is_file():
+            raise InputError(f"missing image {path} (expected beside {doc_path.name})")
+        path = older
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise InputError(f"cannot read image {path} (expected an 8-bit PNG)")
+    return np.asarray(image, dtype=np.uint8)
+
+
+def iter_dataset(folder: Path | str, max_pairs: int | None = None) -> Iterator[tuple[str, np.ndarray, Truth]]:
+    """(name, image, truth) for both sides of every pair (the first ``max_pairs``) in a rendered folder.
+
+    The folder is checked when this is called; images are read lazily, one at a time.
+    """
+    docs = dataset_pairs(folder)
+    if max_pairs is not None:
+        if max_pairs < 1:
+            raise InputError(f"max_pairs must be >= 1, got {max_pairs}")
+        docs = docs[:max_pairs]
+    return _items(docs)
+
+
+def _items(docs: list[Path]) -> Iterator[tuple[str, np.ndarray, Truth]]:
     for doc_path in docs:
-        doc = json.loads(doc_path.read_text())
-        for side, short in (("left", "L"), ("right", "R")):
-            img_path = doc_path.with_name(f"{doc_path.stem}_{short}.png")
-            if not img_path.is_file():  # the older NNNNNN_left.png layout
-                img_path = doc_path.with_name(f"{doc_path.stem}_{side}.png")
-            image = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
-            if image is None:
-                raise InputError(f"cannot read image {img_path}")
-            yield f"{doc_path.stem}_{side}", image, Truth.from_json(doc, side)
+        doc = _read_truth(doc_path)
+        for side, short in SIDES:
+            truth = _side_truth(doc_path, doc, side)
+            yield f"{doc_path.stem}_{side}", _side_image(doc_path, side, short), truth
 
 
 def match(detections: list[Detection], truth: Truth) -> tuple[Detection | None, int]:
@@ -53,16 +108,27 @@ def match(detections: list[Detection], truth: Truth) -> tuple[Detection | None, 
     return hit, len(detections) - (1 if hit is not None else 0)
 
 
+def _time_stats_ms(times_s: list[float]) -> dict[str, float]:
+    t = np.asarray(times_s) if times_s else np.zeros(1)
+    return {"median": float(np.median(t) * 1e3), "p95": float(np.percentile(t, 95) * 1e3)}
+
+
 def evaluate_cascade(cascade: Cascade, items: Iterable[tuple[str, np.ndarray, Truth]]) -> dict[str, Any]:
-    """Recall, precision, per-point key-point error (median, p95, max in px) and time per image."""
+    """Recall, precision, per-point key-point error (median, p95, max in px) and time per image.
+
+    Time per image is wall time (``time_per_image_ms``) and process CPU time (``cpu_time_per_image_ms``,
+    the fairer figure on a loaded machine) of ``cascade.detect`` alone, not of reading the files.
+    """
     n_truth = n_hit = n_det = n_false = 0
     errors: list[np.ndarray] = []
     times_s: list[float] = []
+    cpu_s: list[float] = []
     misses: list[str] = []
     for name, image, truth in items:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         dets = cascade.detect(image)
         times_s.append(time.perf_counter() - t0)
+        cpu_s.append(time.process_time() - c0)
         hit, false = match(dets, truth)
         n_det += len(dets)
         n_false += false
@@ -83,7 +149,6 @@ def evaluate_cascade(cascade: Cascade, items: Iterable[tuple[str, np.ndarray, Tr
                 "p95_px": float(np.percentile(err[:, k], 95)),
                 "max_px": float(np.max(err[:, k])),
             }
-    t = np.asarray(times_s) if times_s else np.zeros(1)
     return {
         "images": len(times_s),
         "beads": n_truth,
@@ -92,6 +157,7 @@ def evaluate_cascade(cascade: Cascade, items: Iterable[tuple[str, np.ndarray, Tr
         "precision": (n_det - n_false) / n_det if n_det else float("nan"),
         "false_detections": n_false,
         "keypoint_error_px": per_point,
-        "time_per_image_ms": {"median": float(np.median(t) * 1e3), "p95": float(np.percentile(t, 95) * 1e3)},
+        "time_per_image_ms": _time_stats_ms(times_s),
+        "cpu_time_per_image_ms": _time_stats_ms(cpu_s),
         "missed": misses[:20],
     }

@@ -1,0 +1,281 @@
+"""Speed benchmarks behind the README's figures: renderer, cascade, measurement, IO board, camera, run.
+
+Each bench returns one JSON-able document with the machine it ran on, medians and the spread, so a figure
+in the README can always be re-measured with the command next to it. Per-item costs are reported as wall
+time and as CPU time of this process (CPU time is what a loaded CI machine distorts least). Devices are
+built through the cell config registry, exactly as a run builds them; the simulators stand in for them.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on (the README quotes it)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (0.0, 0.0, 0.0)
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "load_average_1min": round(load[0], 2),
+    }
+
+
+def summary_ms(values_s: list[float]) -> dict[str, float]:
+    """Median, p95, min and max in milliseconds."""
+    if not values_s:
+        return {"n": 0}
+    ms = sorted(1000.0 * v for v in values_s)
+    p95 = ms[min(len(ms) - 1, round(0.95 * (len(ms) - 1)))]
+    return {
+        "n": len(ms),
+        "median_ms": round(statistics.median(ms), 2),
+        "p95_ms": round(p95, 2),
+        "min_ms": round(ms[0], 2),
+        "max_ms": round(ms[-1], 2),
+    }
+
+
+def _one_core() -> None:
+    """One OpenCV thread: the figures are per core, as the issues state their targets."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+# ---------------------------------------------------------------------------------------------- renderer
+def bench_render(count: int, seed: int) -> dict[str, Any]:
+    """Milliseconds per rendered stereo pair with every optical effect (random sections, mixed glue)."""
+    from simulators.optics import render_random_section
+
+    _one_core()
+    render_random_section(seed)  # warm caches (rays, fixed-pattern noise)
+    wall, cpu = [], []
+    for i in range(count):
+        t0, c0 = time.perf_counter(), time.process_time()
+        render_random_section(seed + 1 + i)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return {
+        "bench": "render",
+        "machine": machine(),
+        "pairs": count,
+        "wall": summary_ms(wall),
+        "cpu": summary_ms(cpu),
+    }
+
+
+# ---------------------------------------------------------------------------------------------- cascade
+def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[str, Any]:
+    """The MTCNN cascade on both images of ``count`` rendered pairs: per image and per stage, one thread."""
+    from simulators.optics import render_random_section
+    from station.measure.mtcnn import Cascade
+
+    _one_core()
+    cascade = Cascade(model_dir)
+    images = []
+    for i in range(count):
+        pair = render_random_section(seed + i)
+        images += [pair.left, pair.right]
+    cascade.detect(images[0])  # warm the sessions
+    wall, cpu = [], []
+    stages: dict[str, list[float]] = {"pnet": [], "rnet": [], "onet": []}
+    candidates: dict[str, list[int]] = {"pnet": [], "rnet": []}
+    for image in images:
+        c0, t0 = time.process_time(), time.perf_counter()
+        cascade.detect(image)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        prepared = cascade.prepare(image)
+        t0 = time.perf_counter()
+        b1 = cascade.stage1(prepared)
+        t1 = time.perf_counter()
+        b2 = cascade.stage2(prepared, b1)
+        t2 = time.perf_counter()
+        cascade.stage3(prepared, b2)
+        t3 = time.perf_counter()
+        stages["pnet"].append(t1 - t0)
+        stages["rnet"].append(t2 - t1)
+        stages["onet"].append(t3 - t2)
+        candidates["pnet"].append(len(b1))
+        candidates["rnet"].append(len(b2))
+    settings = {
+        "min_size_px": cascade.min_size_px,
+        "thresholds": list(cascade.thresholds),
+        "factor": cascade.factor,
+        "stripe_band": bool(getattr(cascade, "stripe_band", False)),
+    }
+    return {
+        "bench": "cascade",
+        "machine": machine(),
+        "images": len(images),
+        "image_size_px": list(images[0].shape[::-1]),
+        "models": str(cascade.model_dir),
+        "settings": settings,
+        "wall": summary_ms(wall),
+        "cpu": summary_ms(cpu),
+        "stages_wall": {k: summary_ms(v) for k, v in stages.items()},
+        "candidates_median": {k: float(np.median(v)) for k, v in candidates.items()},
+    }
+
+
+# -------------------------------------------------------------------------------------------- IO board
+@contextmanager
+def _emulator(listen_url: str) -> Iterator[Any]:
+    from simulators.io_board import IOBoardEmulator
+
+    emulator = IOBoardEmulator(listen_url)
+    emulator.start()
+    try:
+        yield emulator
+    finally:
+        emulator.stop()
+
+
+def _board(url: str, heartbeat_ms: int = 0) -> Any:
+    from station.config import DeviceConfig, build_device
+
+    params: dict[str, Any] = {"url": url, "timeout_s": 0.5, "max_attempts": 3, "watchdog_ms": 2000}
+    if heartbeat_ms:
+        params["heartbeat_ms"] = heartbeat_ms
+    return build_device("io_board", DeviceConfig(backend="serial", params=params))
+
+
+def bench_serial(count: int) -> dict[str, Any]:
+    """HEARTBEAT round trips through the real driver to the firmware emulator on a pty and on socket://."""
+    rows: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="bench-io-") as tmp:
+        for name, listen in (("pty", f"pty:{Path(tmp) / 'ioboard'}"), ("socket", "socket://127.0.0.1:0")):
+            with _emulator(listen) as emulator:
+                board = _board(emulator.url, heartbeat_ms=1000)
+                try:
+                    for _ in range(20):
+                        board.ping()
+                    rts = [board.ping() for _ in range(count)]
+                finally:
+                    board.close()
+            rows[name] = summary_ms(rts)
+            rts_sorted = sorted(rts)
+            rows[name]["p99_ms"] = round(
+                1000.0 * rts_sorted[min(len(rts) - 1, int(0.99 * (len(rts) - 1)))], 3
+            )
+    return {"bench": "serial", "machine": machine(), "round_trip": rows}
+
+
+def bench_trigger_to_pair(count: int, seed: int) -> dict[str, Any]:
+    """Laser on, trigger, laser off through the board; the frame pair through the virtual camera and the
+    ``net`` camera driver, rendering included: what a section's capture costs in the simulated cell."""
+    from simulators.camera import VirtualStereoCameraServer
+    from simulators.optics import random_section_scene
+    from station.config import DeviceConfig, build_device
+
+    _one_core()
+    world, cam2base, rig, _, _ = random_section_scene(seed)
+    trigger_to_pair, render_only = [], []
+    with _emulator("socket://127.0.0.1:0") as emulator:
+        server = VirtualStereoCameraServer(
+            lambda: cam2base,
+            world=world,
+            rig=rig,
+            seed=seed,
+            laser_source=lambda: emulator.last_trigger_power_pct > 0,
+        )
+        server.attach(emulator)
+        server.start()
+        board = _board(emulator.url, heartbeat_ms=100)
+        camera = build_device(
+            "camera", DeviceConfig(backend="net", params={"url": server.url, "timeout_s": 5.0})
+        )
+        try:
+            for i in range(count + 1):
+                t0 = time.perf_counter()
+                board.set_laser(True, 100.0)
+                event = board.trigger(300, 0)
+                board.set_laser(False)
+                camera.wait_pair(event.trigger_id, timeout_s=30.0)
+                if i:  # the first pair warms the renderer's caches
+                    trigger_to_pair.append(time.perf_counter() - t0)
+            render = server.render
+            for _ in range(min(count, 10)):
+                t0 = time.perf_counter()
+                render(cam2base, laser_on=True)
+                render_only.append(time.perf_counter() - t0)
+        finally:
+            camera.close()
+            board.close()
+            server.stop()
+    return {
+        "bench": "trigger",
+        "machine": machine(),
+        "trigger_to_pair": summary_ms(trigger_to_pair),
+        "render_only": summary_ms(render_only),
+    }
+
+
+# -------------------------------------------------------------------------------------------- the run
+def bench_run(
+    recipe: Path, config: Path, out: Path, runner: Callable[..., Any] = subprocess.run
+) -> dict[str, Any]:
+    """The recipe in the simulated cell, then the same path as a dry run (motion and settle only).
+
+    The ratio is the issue's figure: at most 1.10 means measuring overlaps moving.
+    """
+    import json
+
+    def station(*args: str) -> dict[str, Any]:
+        cmd = [
+            sys.executable,
+            "-m",
+            "station.cli",
+            "run",
+            str(recipe),
+            "--config",
+            str(config),
+            "--sim",
+            *args,
+        ]
+        done = runner(cmd, cwd=REPO, capture_output=True, text=True, timeout=1800)
+        if done.returncode not in (0, 1):
+            raise RuntimeError(f"station run exited {done.returncode}: {done.stderr.strip()[-500:]}")
+        doc: dict[str, Any] = json.loads(done.stdout)
+        return doc
+
+    full = station("--json", "--data", str(out / "data"))
+    dry = station("--dry-run", "--json", "--data", str(out / "data-dry-run"))
+    total_s = float(full["timing"]["total_s"])
+    pure_s = float(dry["timing"]["total_s"])
+    return {
+        "bench": "run",
+        "machine": machine(),
+        "recipe": str(recipe),
+        "sections": len(full.get("sections", [])),
+        "verdict": full.get("verdict"),
+        "outcome": full.get("outcome"),
+        "inspection_s": round(total_s, 2),
+        "motion_and_settle_s": round(pure_s, 2),
+        "ratio": round(total_s / pure_s, 3),
+        "timing_s": {k: round(float(v), 3) for k, v in full["timing"].items()},
+    }

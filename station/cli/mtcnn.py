@@ -1,0 +1,177 @@
+"""``station mtcnn detect|eval``: run the bead cascade on one image, or score it on a rendered dataset.
+
+``detect`` prints ``{"detections": [{"box": [x1, y1, x2, y2], "score": s, "landmarks": [[x, y], ...]}]}``
+in 0-based pixels (landmarks only when the O-Net has a landmark head). The image is read with OpenCV (BGR)
+and converted to RGB for 3-channel models (the original face weights), to grey for 1-channel models (ours).
+``eval`` reports recall and precision at IoU 0.5, key-point error per point and time per image on a folder
+written by ``station sim render``. The cascade and onnxruntime are imported inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from station.cli._output import emit_json
+from station.errors import ConfigError, InputError
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from station.measure.mtcnn import Cascade
+
+MODEL_FILES = ("pnet.onnx", "rnet.onnx", "onet.onnx")
+
+
+def _cascade(args: argparse.Namespace) -> Cascade:
+    from station.measure.mtcnn import Cascade, default_model_dir
+
+    folder = Path(args.models) if args.models else default_model_dir()
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: no such models folder (expected {', '.join(MODEL_FILES)})")
+    thresholds = args.thresholds
+    if thresholds is not None and not all(0.0 <= t <= 1.0 for t in thresholds):
+        raise InputError(f"--thresholds: expected 3 probabilities in [0, 1] (P R O), got {list(thresholds)}")
+    return Cascade(folder, min_size_px=args.min_size, thresholds=thresholds, factor=args.factor)
+
+
+def read_image(path: str, channels: int) -> np.ndarray:
+    """The image as the model wants it: read as BGR, then RGB (3 channels) or grey (1 channel), uint8."""
+    import cv2
+
+    if not Path(path).is_file():
+        raise InputError(f"image {path}: no such file")
+    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError(f"image {path}: cannot read it (expected a PNG, JPEG or other OpenCV image file)")
+    code = cv2.COLOR_BGR2RGB if channels == 3 else cv2.COLOR_BGR2GRAY
+    return cv2.cvtColor(bgr, code)
+
+
+def _detect(args: argparse.Namespace) -> int:
+    cascade = _cascade(args)
+    image = read_image(args.image, cascade.channels)
+    detections = [d.to_dict() for d in cascade.detect(image)]
+    if args.json:
+        emit_json({"detections": detections})
+        return 0
+    height, width = image.shape[:2]
+    print(
+        f"{len(detections)} detection(s) in {args.image} ({width} x {height} px, "
+        f"{cascade.channels}-channel models in {cascade.model_dir})"
+    )
+    for k, det in enumerate(detections):
+        box = ", ".join(f"{v:.1f}" for v in det["box"])
+        print(f"  #{k}  score {det['score']:.3f}  box [{box}]")
+        for name, (x, y) in zip("ABCDE", det.get("landmarks", []), strict=False):
+            print(f"      {name}  ({x:.1f}, {y:.1f})")
+    return 0
+
+
+def _finite(value: Any) -> Any:
+    """NaN (no bead, no detection in the data) -> null, so the JSON stays valid."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _pct(value: float | None) -> str:
+    return "n/a" if value is None else f"{100.0 * value:.1f} %"
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from station.train.evaluate import dataset_pairs, evaluate_cascade, iter_dataset
+
+    if args.limit is not None and args.limit < 1:
+        raise InputError(f"--limit: expected a number of pairs >= 1, got {args.limit}")
+    pairs = dataset_pairs(args.data)  # refuse a missing or empty folder before loading the models
+    cascade = _cascade(args)
+    metrics = evaluate_cascade(cascade, iter_dataset(args.data, max_pairs=args.limit))
+    doc = _finite(
+        {
+            "data": str(args.data),
+            "pairs": min(len(pairs), args.limit or len(pairs)),
+            "models": str(cascade.model_dir),
+            "min_size_px": cascade.min_size_px,
+            "thresholds": list(cascade.thresholds),
+            "factor": cascade.factor,
+            "match_iou": 0.5,
+            **metrics,
+        }
+    )
+    if args.json:
+        emit_json(doc)
+        return 0
+    print(
+        f"{doc['images']} images ({doc['pairs']} pairs, {doc['beads']} with a bead) in {doc['data']}, "
+        f"models {doc['models']}"
+    )
+    print(f"recall    {_pct(doc['recall'])}   precision {_pct(doc['precision'])}   (IoU >= 0.5)")
+    print("key-point error before refinement (px):")
+    for name, stats in doc["keypoint_error_px"].items():
+        print(
+            f"  {name}  median {stats['median_px']:6.2f}   p95 {stats['p95_px']:6.2f}   "
+            f"max {stats['max_px']:6.2f}"
+        )
+    wall, cpu = doc["time_per_image_ms"], doc["cpu_time_per_image_ms"]
+    print(
+        f"time per image: median {wall['median']:.1f} ms wall, {cpu['median']:.1f} ms CPU "
+        f"(p95 {wall['p95']:.1f} / {cpu['p95']:.1f} ms)"
+    )
+    if doc["missed"]:
+        print(f"missed: {', '.join(doc['missed'])}")
+    return 0
+
+
+def _cascade_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--models", default=None, help="model folder (pnet/rnet/onet.onnx); default: the shipped bead models"
+    )
+    p.add_argument(
+        "--min-size",
+        type=float,
+        default=None,
+        help="smallest object in px (default: the models' cascade.json)",
+    )
+    p.add_argument(
+        "--thresholds",
+        type=float,
+        nargs=3,
+        metavar=("P", "R", "O"),
+        default=None,
+        help="score thresholds of P-Net, R-Net, O-Net (default: the models' cascade.json)",
+    )
+    p.add_argument(
+        "--factor", type=float, default=None, help="pyramid scale factor in (0, 1) (default 0.709)"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("mtcnn", help="the MTCNN bead detector: detect on an image, evaluate on a dataset")
+    verbs = p.add_subparsers(dest="mtcnn_verb", metavar="ACTION", required=True)
+    det = verbs.add_parser(
+        "detect",
+        help="run the cascade on one image: boxes, scores, key points A..E (0-based px)",
+        description=__doc__,
+    )
+    det.add_argument("image", help="image file (read with OpenCV)")
+    _cascade_options(det)
+    det.set_defaults(handler=_detect)
+    ev = verbs.add_parser(
+        "eval",
+        help="recall, precision (IoU 0.5), key-point error per point and time per image on a rendered folder",
+        description=__doc__,
+    )
+    ev.add_argument(
+        "--data", required=True, help="folder written by `station sim render` (NNNN_L/R.png, NNNN.json)"
+    )
+    ev.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs")
+    _cascade_options(ev)
+    ev.set_defaults(handler=_eval)
