@@ -6,8 +6,11 @@ section is two-dimensional: a robust plane fit gives in-plane coordinates (s alo
 toe towards the right one, r perpendicular to it towards the cameras). The substrate on both sides of the
 bead is fitted by one line (the two sides are collinear on a flat part), the height above it is computed
 for every stripe point, and each toe is where the bead flank meets the substrate: the flank band between a
-noise-derived floor and 35 % of the height is fitted with s as a quadratic in height, evaluated at height 0
+noise-derived floor and 50 % of the height is fitted with s as a quadratic in height, evaluated at height 0
 (exact to second order for parabolic, elliptic and circular caps, whose toes have finite contact angles).
+Where the stripe breaks off between flank and substrate (black glue's dark flank, a flank too steep for the
+cameras), the toe is where the stripe resumes on the substrate (``substrate_end_toe``): the substrate's
+stripe runs up to the bead's edge, and that is the renderer's and DESIGN.md's toe.
 The apex is the point farthest from the chord D-E, located to sub-sample with a local parabola.
 """
 
@@ -31,8 +34,13 @@ class ToeSettings:
     band_low_fraction: float = 0.04  # ... or at this fraction of the bead height, whichever is higher
     band_high_fraction: float = 0.5
     blur_mm: float = 0.1  # image blur (stripe width + smoothing) in the section plane; the pipeline sets it
-    gap_toe: str = "seed"  # inside a gap: "seed" (the refined cascade point) or "flank" (extrapolation)
-    gap_min_mm: float = 0.25  # a stretch without stripe longer than this (and 4 blurs) next to a toe is a gap
+    # Inside a gap between flank and substrate: "substrate" (where the stripe resumes on the substrate, the
+    # data's own toe), "seed" (the refined cascade point, clamped to the gap) or "flank" (extrapolation).
+    gap_toe: str = "substrate"
+    gap_min_mm: float = 0.25  # a stretch without stripe longer than this ...
+    gap_min_blurs: float = 2.5  # ... and than this many blurs, next to a toe, is a gap
+    gap_end_steps: float = 1.0  # the toe lies this many point spacings inward of the substrate end of a gap
+    steep_landing: bool = True  # a flank that drops through the fit band between two samples lands at its toe
     exclusion_blurs: float = 1.5  # flank points nearer the toe than this many blurs are rounded by the blur
     min_side_mm: float = 0.4  # a substrate side shorter than this is "not visible"
     noise_floor_mm: float = 0.004
@@ -109,6 +117,7 @@ def _flank_toe(
     floor: float,
     blur_mm: float,
     exclusion_blurs: float = 3.0,
+    landing: bool = False,
 ) -> float | None:
     """s where the flank reaches height 0, for one side of the apex.
 
@@ -127,6 +136,13 @@ def _flank_toe(
     start = int(tops[-1]) + 1 if len(tops) else 0
     flank = np.arange(start, foot)
     flank = flank[h[flank] >= low]
+    if len(flank) < 2 and landing:
+        # The flank drops from above the band to (almost) the substrate between two samples: too steep to
+        # sample (as in a gap), so the toe is where the stripe lands on the substrate.
+        below = np.arange(start, foot + 1)
+        below = below[h[below] < low]
+        if len(below):
+            return float(s[below[0]])
     if len(flank) < 2:
         i0 = max(foot - 1, 0)
         h0, h1 = float(h[i0]), float(h[foot])
@@ -146,6 +162,24 @@ def _flank_toe(
             break
         toe = new
     return toe
+
+
+def substrate_end_toe(s: FloatArray, g: int, *, steps: float = 1.0) -> float:
+    """The toe of a flank whose stripe breaks off before the substrate: where the stripe resumes on the
+    substrate, moved ``steps`` point spacings back towards the bead.
+
+    ``s`` runs from the apex outwards and the gap lies between samples ``g`` and ``g + 1``. The stripe on the
+    substrate runs up to the bead's edge (black glue swallows the laser on the flank; a flank too steep for
+    the cameras leaves the same hole), so the first substrate point after the gap is the last stripe sample
+    before the edge: the edge itself lies between it and the next, unseen, sample. The cloud interleaves
+    the two cameras' centres, so its median spacing is about half a pixel's footprint and one spacing is
+    the expected half-sample offset. No seed is needed, so the toe is the data's in a one-sided detection too.
+    """
+    s_sub = float(s[g + 1])
+    after = s[g + 1 : g + 9]
+    spacing = float(np.median(np.abs(np.diff(after)))) if len(after) >= 3 else 0.0
+    inward = float(np.sign(s[g] - s[g + 1]))
+    return s_sub + inward * steps * spacing
 
 
 def analyse_section(
@@ -255,7 +289,7 @@ def analyse_section(
         seed_s = (np.asarray(initial_keypoints_mm, dtype=np.float64) - origin) @ axis_s
     toes: list[float] = []
     bead_ends: list[FloatArray | None] = []  # B (C) where the stripe breaks between bead and substrate
-    gap_mm = max(cfg.gap_min_mm, 2.5 * cfg.blur_mm)
+    gap_mm = max(cfg.gap_min_mm, cfg.gap_min_blurs * cfg.blur_mm)
     for outward, side_name in ((-1, "left"), (1, "right")):
         idx = np.arange(i_apex, -1, -1) if outward < 0 else np.arange(i_apex, len(s))
         toe = _flank_toe(
@@ -266,11 +300,13 @@ def analyse_section(
             floor=2.0 * noise,
             blur_mm=cfg.blur_mm,
             exclusion_blurs=cfg.exclusion_blurs,
+            landing=cfg.steep_landing,
         )
         bead_end = None
-        # A stretch without stripe between the flank and the substrate (laser shadow, a camera that cannot
-        # see the flank): the data cannot place the toe inside it, so the seed (the refined cascade points)
-        # does, and D / B become the two ends as DESIGN.md defines them when the seed says they differ.
+        # A stretch without stripe between the flank and the substrate (black glue's dark flank, a flank too
+        # steep for the cameras, a laser shadow): the stripe resumes on the substrate at the bead's edge, so
+        # that end of the gap is the toe (``substrate_end_toe``). The older rules are kept for comparison:
+        # the seed (refined cascade points) clamped to the gap, or the flank's extrapolation.
         s_side, h_side = s[idx], height[idx]
         under_floor = np.nonzero(h_side < 2.0 * noise)[0]
         foot_i = int(under_floor[0]) if len(under_floor) else len(s_side) - 1
@@ -283,7 +319,9 @@ def analyse_section(
                 s_in, s_out = float(s_side[g]), float(s_side[g + 1])
                 lo_s, hi_s = min(s_in, s_out), max(s_in, s_out)
                 flank_inside = toe is not None and lo_s <= toe <= hi_s
-                if cfg.gap_toe == "flank" and flank_inside:
+                if cfg.gap_toe == "substrate":
+                    toe = substrate_end_toe(s_side, g, steps=cfg.gap_end_steps)
+                elif cfg.gap_toe == "flank" and flank_inside:
                     pass  # the flank's extrapolation to the substrate, where it lands inside the gap
                 elif seed_s is not None:
                     d_i, b_i = (D, B) if outward < 0 else (E, C)

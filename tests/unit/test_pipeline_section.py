@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from station.measure.bead import A, B, C, D, E, bead_height_mm, bead_width_mm
-from station.measure.toes import ToeSettings, analyse_section, safe_analyse_section
+from station.measure.toes import ToeSettings, analyse_section, safe_analyse_section, substrate_end_toe
 
 # A section frame placed 200 mm in front of the camera: x across the bead, z up towards the camera.
 ROT = Rotation.from_rotvec([2.6, 0.3, -0.2]).as_matrix()
@@ -67,18 +67,94 @@ def test_the_seed_orients_d_before_e() -> None:
     assert np.linalg.norm(sec.keypoints_mm[D] - seed[D]) < 0.05  # D follows the seed's D
 
 
-def test_a_gap_at_a_toe_takes_the_seed_and_keeps_b_apart_from_d() -> None:
+def test_the_seed_rule_for_a_gap_takes_the_seed_and_keeps_b_apart_from_d() -> None:
     x, z = profile()
     keep = ~((x > -3.4) & (x < -2.5))  # no stripe from the substrate up the left flank (a laser shadow)
     seed = truth_keypoints()
     seed[B] = to_cam(np.array([-2.55]), np.array([1.5 * (1 - (2 * 2.55 / 6) ** 2)]))[0]
     seed[D] = to_cam(np.array([-3.35]), np.array([0.0]))[0]
-    sec = analyse_section(to_cam(x[keep], z[keep]), initial_keypoints_mm=seed, settings=SHARP)
+    cfg = ToeSettings(blur_mm=0.01, gap_toe="seed")
+    sec = analyse_section(to_cam(x[keep], z[keep]), initial_keypoints_mm=seed, settings=cfg)
     assert sec is not None
     assert "left_stripe_gap" in sec.flags
     assert np.linalg.norm(sec.keypoints_mm[D] - seed[D]) < 0.02
     assert np.linalg.norm(sec.keypoints_mm[B] - seed[B]) < 0.02
     assert "right_stripe_gap" not in sec.flags
+
+
+def dark_flank_cloud(step: float = 0.02, noise: float = 0.0, seed: int = 0) -> np.ndarray:
+    """Black glue: the stripe runs on the substrate right up to the toes (x = -3, 3) and vanishes on the
+    flanks below 80 % of the height (the glue swallows the laser there)."""
+    x, z = profile(step=step, noise=noise, seed=seed)
+    dark = (np.abs(x) < 3.0) & (z < 0.8 * 1.5)
+    return to_cam(x[~dark], z[~dark])
+
+
+def test_a_gap_at_a_toe_puts_the_toe_where_the_stripe_lands_on_the_substrate_not_at_the_seed() -> None:
+    seed = truth_keypoints()
+    seed[[B, D]] = to_cam(np.array([-2.6, -2.6]), np.zeros(2))  # the cascade 0.4 mm inside the bead
+    seed[[C, E]] = to_cam(np.array([3.35, 3.35]), np.zeros(2))  # ... and 0.35 mm out on the substrate
+    sec = analyse_section(dark_flank_cloud(), initial_keypoints_mm=seed, settings=SHARP)
+    assert sec is not None
+    assert {"left_stripe_gap", "right_stripe_gap"} <= set(sec.flags)
+    kp = sec.keypoints_mm
+    truth = truth_keypoints()
+    assert np.linalg.norm(kp[D] - truth[D]) < 0.03
+    assert np.linalg.norm(kp[E] - truth[E]) < 0.03
+    np.testing.assert_allclose(kp[B], kp[D])
+    assert bead_width_mm(kp) == pytest.approx(6.0, abs=0.04)
+    # the seed rule (the previous behaviour) follows the cascade into the gap instead
+    old = analyse_section(
+        dark_flank_cloud(), initial_keypoints_mm=seed, settings=ToeSettings(blur_mm=0.01, gap_toe="seed")
+    )
+    assert old is not None
+    assert abs(bead_width_mm(old.keypoints_mm) - 6.0) > 0.2
+
+
+def test_a_gap_without_a_seed_still_gives_the_data_toe_and_no_unseeded_flag() -> None:
+    sec = analyse_section(dark_flank_cloud(), settings=SHARP)
+    assert sec is not None
+    assert not any(f.endswith("_toe_in_unseeded_gap") for f in sec.flags)
+    assert bead_width_mm(sec.keypoints_mm) == pytest.approx(6.0, abs=0.04)
+
+
+def test_gap_toes_are_repeatable_under_fresh_noise() -> None:
+    widths = []
+    for k in range(5):
+        cloud = dark_flank_cloud(noise=0.01, seed=10 + k)
+        sec = analyse_section(
+            cloud, initial_keypoints_mm=truth_keypoints(), settings=ToeSettings(blur_mm=0.05)
+        )
+        assert sec is not None
+        widths.append(bead_width_mm(sec.keypoints_mm))
+    assert float(np.std(widths, ddof=1)) < 0.02
+    assert abs(float(np.mean(widths)) - 6.0) < 0.04
+
+
+def test_substrate_end_toe_steps_back_towards_the_bead() -> None:
+    s = np.array([0.0, 0.5, 0.52, 0.54, 0.56, 0.58])  # outward: the last flank point, then the substrate
+    assert substrate_end_toe(s, 0, steps=1.0) == pytest.approx(0.5 - 0.02)
+    assert substrate_end_toe(-s, 0, steps=1.0) == pytest.approx(-0.5 + 0.02)
+    assert substrate_end_toe(s, 0, steps=0.0) == pytest.approx(0.5)
+
+
+def test_a_flank_too_steep_to_sample_lands_at_its_toe() -> None:
+    x = np.arange(-8.0, 8.0, 0.02)
+    z = np.where(np.abs(x) < 1.5, 1.0 * (1 - np.abs(x / 1.5) ** 6), 0.0)  # slumped: steep toes at +-1.5
+    # no stripe on the flank between 3 % and 55 % of the height: a hole shorter than a gap, across the band
+    hole = (np.abs(x) < 1.5) & (z > 0.03) & (z < 0.55)
+    assert float(np.ptp(x[hole & (x < 0)])) < 0.25
+    seed = truth_keypoints(width=3.0, height=1.0)
+    cloud = to_cam(x[~hole], z[~hole])
+    sec = analyse_section(cloud, initial_keypoints_mm=seed, settings=SHARP)
+    assert sec is not None
+    assert not any(f.endswith("_stripe_gap") for f in sec.flags)
+    assert bead_width_mm(sec.keypoints_mm) == pytest.approx(3.0, abs=0.05)
+    old = analyse_section(
+        cloud, initial_keypoints_mm=seed, settings=ToeSettings(blur_mm=0.01, steep_landing=False)
+    )
+    assert old is not None
+    assert abs(bead_width_mm(old.keypoints_mm) - 3.0) > abs(bead_width_mm(sec.keypoints_mm) - 3.0)
 
 
 def test_points_under_the_substrate_are_dropped() -> None:
