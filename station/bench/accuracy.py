@@ -109,7 +109,7 @@ class MemoDetector:
 
     def __init__(self, inner: Any) -> None:
         self.inner = inner
-        self._cache: dict[bytes, Any] = {}
+        self._cache: dict[Any, Any] = {}
         self.pair_detect_ms = 0.0
 
     def prime(self, image: Any, keypoints_px: Any, box_px: Any = None) -> None:
@@ -128,6 +128,20 @@ class MemoDetector:
         if key not in self._cache:
             c0 = time.thread_time()
             self._cache[key] = self.inner.detect(image)
+            self.pair_detect_ms += 1e3 * (time.thread_time() - c0)
+        return self._cache[key]
+
+    def detect_in(self, image: Any, region_px: Any) -> Any:
+        """The stereo search of the pipeline (the right image inside the left box's epipolar band)."""
+        from station.bench.synthetic import PerturbedTruthDetector
+
+        inner = getattr(self.inner, "detect_in", None)
+        if inner is None:
+            return self.detect(image)
+        key = (PerturbedTruthDetector.fingerprint(image), tuple(float(v) for v in region_px))
+        if key not in self._cache:
+            c0 = time.thread_time()
+            self._cache[key] = inner(image, region_px)
             self.pair_detect_ms += 1e3 * (time.thread_time() - c0)
         return self._cache[key]
 

@@ -12,6 +12,18 @@ square and crop exactly the way the cascade does.
 
 Runs any model folder that follows DESIGN.md 6 (input ``image``; outputs ``prob``, ``bbox`` and optionally
 ``landmarks``), with 1 (mono) or 3 (RGB) input channels read from the model.
+
+Speed (the same detections, faster):
+
+- ``stripe_band`` (on for the bead models through ``cascade.json``, off by default): a bead box contains
+  laser-stripe pixels, so each pyramid level is resampled and scanned by P-Net only on the cells whose
+  windows can touch the stripe's span (band.py) widened by ``band_margin`` window sides. The scales, the
+  cells' values (an even start and an even interior length keep the stride-2 grid and the ceil-mode pooling
+  exact) and the boxes are those of the whole image; no stripe found: the whole image is scanned.
+  :meth:`Cascade.detect_in` restricts the scan to a region the same way (the stereo search).
+- Band levels are INTER_AREA resamples read off the integral image (``area_level``); R-Net / O-Net crops
+  of boxes at least the patch size likewise, all at once (``crop_patches``).
+- 'Union' NMS in OpenCV with identical results; R-Net / O-Net batches run in chunks of 32 (cache).
 """
 
 from __future__ import annotations
@@ -19,7 +31,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +40,7 @@ import numpy as np
 import onnxruntime as ort
 
 from station.errors import ErrorCode, InputError, StationError
+from station.measure.band import BandSettings, StripeBand, find_stripe_band
 
 STAGES = ("pnet", "rnet", "onet")
 PNET_STRIDE_PX = 2
@@ -36,7 +49,8 @@ DEFAULT_FACTOR = 0.709
 DEFAULT_THRESHOLDS = (0.6, 0.7, 0.7)
 DEFAULT_MIN_SIZE_PX = 20.0
 SETTINGS_FILE = "cascade.json"
-MAX_BATCH = 512
+MAX_BATCH = 32  # a batch runs in chunks this big: 100+ R-Net crops at once spill the L2 cache (+10 % time)
+DEFAULT_BAND_MARGIN = 0.5  # stripe band: windows within this many window sides of the stripe are scanned
 
 
 def default_model_dir() -> Path:
@@ -62,12 +76,15 @@ class Detection:
 def read_settings(model_dir: Path) -> dict[str, Any]:
     """Cascade defaults shipped beside the models (``cascade.json``), else the MATLAB demo's defaults.
 
-    The bead models record the min size that suits the bead sizes they were trained on.
+    The bead models record the min size that suits the bead sizes they were trained on, and switch the
+    stripe band on (P-Net only where a window can touch the laser stripe; off for other models, e.g. faces).
     """
     settings: dict[str, Any] = {
         "min_size_px": DEFAULT_MIN_SIZE_PX,
         "thresholds": list(DEFAULT_THRESHOLDS),
         "factor": DEFAULT_FACTOR,
+        "stripe_band": False,
+        "band_margin": DEFAULT_BAND_MARGIN,
     }
     path = model_dir / SETTINGS_FILE
     if path.is_file():
@@ -77,7 +94,8 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             raise StationError(f"cannot read {path}: {exc}", code=ErrorCode.CONFIG, device="mtcnn") from exc
         if not isinstance(doc, dict):
             raise StationError(f"{path}: expected a JSON object", code=ErrorCode.CONFIG, device="mtcnn")
-        settings.update({k: doc[k] for k in ("min_size_px", "thresholds", "factor") if k in doc})
+        keys = ("min_size_px", "thresholds", "factor", "stripe_band", "band_margin")
+        settings.update({k: doc[k] for k in keys if k in doc})
     return settings
 
 
@@ -86,8 +104,23 @@ def nms(boxes: np.ndarray, scores: np.ndarray, threshold: float, method: str = "
     """Greedy NMS with +1 areas (MATLAB nms.m); returns kept indices, highest score first.
 
     A box survives when its overlap with every kept box is <= threshold. 'Min' divides the intersection by
-    the smaller area.
+    the smaller area. 'Union' runs in OpenCV's NMS when it gives the same answer: OpenCV's IoU without +1
+    of boxes one pixel wider is the +1 IoU, it keeps the same "<= threshold" boxes, and it breaks score ties
+    by the lowest index where MATLAB takes the highest, so the boxes go in reversed.
     """
+    if boxes.shape[0] == 0:
+        return np.zeros(0, dtype=np.intp)
+    if method != "Min":
+        fast = _nms_union_opencv(boxes, scores, threshold)
+        if fast is not None:
+            return fast
+    return nms_reference(boxes, scores, threshold, method)
+
+
+def nms_reference(
+    boxes: np.ndarray, scores: np.ndarray, threshold: float, method: str = "Union"
+) -> np.ndarray:
+    """The MATLAB nms.m loop in numpy (what :func:`nms` must equal)."""
     if boxes.shape[0] == 0:
         return np.zeros(0, dtype=np.intp)
     x1, y1, x2, y2 = boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3]
@@ -109,6 +142,23 @@ def nms(boxes: np.ndarray, scores: np.ndarray, threshold: float, method: str = "
             overlap = inter / (area[i] + area[rest] - inter)
         order = rest[overlap <= threshold]
     return np.asarray(keep, dtype=np.intp)
+
+
+def _nms_union_opencv(boxes: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarray | None:
+    """``nms(..., "Union")`` by cv2.dnn.NMSBoxes, or None where it could differ (scores not float32 or <= 0,
+    degenerate boxes)."""
+    s32 = np.asarray(scores, dtype=np.float32)
+    if not (np.array_equal(s32, scores) and bool(np.all(s32 > 0.0))):
+        return None
+    rev = boxes[::-1, :4].astype(np.float64)
+    w = rev[:, 2] - rev[:, 0] + 1.0
+    h = rev[:, 3] - rev[:, 1] + 1.0
+    if not (bool(np.all(w > 0.0)) and bool(np.all(h > 0.0))):
+        return None
+    rects = np.column_stack([rev[:, 0], rev[:, 1], w, h])
+    found = cv2.dnn.NMSBoxes(rects, s32[::-1].copy(), 0.0, float(threshold))  # type: ignore[arg-type]
+    kept = np.asarray(found, dtype=np.intp)
+    return (boxes.shape[0] - 1 - kept.ravel()).astype(np.intp)
 
 
 def square_boxes(boxes: np.ndarray) -> np.ndarray:
@@ -142,27 +192,65 @@ def regress(boxes: np.ndarray, offsets: np.ndarray, plus_one: bool) -> np.ndarra
     return out
 
 
-def crop_patches(image: np.ndarray, boxes: np.ndarray, size_px: int) -> np.ndarray:
+def crop_patches(
+    image: np.ndarray, boxes: np.ndarray, size_px: int, integral: np.ndarray | None = None
+) -> np.ndarray:
     """Zero-padded crops of integer MATLAB boxes (1-based, inclusive), resized to size_px (INTER_AREA).
 
-    ``image`` is H x W (mono) or H x W x C; returns float32 N x H x W x C in raw pixel values.
+    ``image`` is H x W (mono) or H x W x C; returns float32 N x H x W x C in raw pixel values. Boxes at
+    least ``size_px`` on each side are area averages, computed for all boxes at once from the integral image
+    (``integral``: ``cv2.integral(image)``, made here when not given); the zero padding outside the image
+    adds nothing to an integral, so the positions are only clamped. Smaller boxes (an up-scaling, where
+    OpenCV's INTER_AREA interpolates instead) are resized one by one from a zero-padded canvas.
     """
     img = image if image.ndim == 3 else image[:, :, None]
     height, width, channels = img.shape
-    out = np.zeros((boxes.shape[0], size_px, size_px, channels), dtype=np.float32)
-    for k, (bx1, by1, bx2, by2) in enumerate(boxes[:, :4].astype(np.int64)):
-        w = int(bx2 - bx1 + 1)
-        h = int(by2 - by1 + 1)
-        if w <= 0 or h <= 0:
+    n = boxes.shape[0]
+    out = np.zeros((n, size_px, size_px, channels), dtype=np.float32)
+    if n == 0:
+        return out
+    ib = boxes[:, :4].astype(np.int64)
+    w = ib[:, 2] - ib[:, 0] + 1
+    h = ib[:, 3] - ib[:, 1] + 1
+    big = (w >= size_px) & (h >= size_px)
+    if np.any(big):
+        table = cv2.integral(image) if integral is None else integral
+        if table.ndim == 2:
+            table = table[:, :, None]
+        k = np.nonzero(big)[0]
+        steps = np.arange(size_px + 1, dtype=np.float64)
+        sx, sy = w[k] / size_px, h[k] / size_px
+        pos_x = np.clip((ib[k, 0] - 1)[:, None] + steps[None, :] * sx[:, None], 0.0, float(width))
+        pos_y = np.clip((ib[k, 1] - 1)[:, None] + steps[None, :] * sy[:, None], 0.0, float(height))
+        ix = np.minimum(np.floor(pos_x).astype(np.intp), width - 1)
+        iy = np.minimum(np.floor(pos_y).astype(np.intp), height - 1)
+        wx = (pos_x - ix)[:, None, :, None]
+        wy = (pos_y - iy)[:, :, None, None]
+        r0, c0 = iy[:, :, None], ix[:, None, :]
+        r1, c1 = r0 + 1, c0 + 1
+        top = table[r0, c0].astype(np.float64)
+        top += (table[r0, c1] - top) * wx
+        bottom = table[r1, c0].astype(np.float64)
+        bottom += (table[r1, c1] - bottom) * wx
+        grid = top + (bottom - top) * wy  # N x (size + 1) x (size + 1) x C corner integrals
+        area = grid[:, 1:, 1:] - grid[:, :-1, 1:] - grid[:, 1:, :-1] + grid[:, :-1, :-1]
+        out[k] = area / (sx * sy)[:, None, None, None]
+    for j in np.nonzero(~big)[0]:
+        bx1, by1 = int(ib[j, 0]), int(ib[j, 1])
+        bw, bh = int(w[j]), int(h[j])
+        if bw <= 0 or bh <= 0:
             continue
-        canvas = np.zeros((h, w, channels), dtype=np.float32)
-        c0, r0 = int(bx1) - 1, int(by1) - 1  # 0-based first column/row of the box
-        sc0, sr0 = max(c0, 0), max(r0, 0)
-        sc1, sr1 = min(c0 + w, width), min(r0 + h, height)
-        if sc1 > sc0 and sr1 > sr0:
-            canvas[sr0 - r0 : sr1 - r0, sc0 - c0 : sc1 - c0] = img[sr0:sr1, sc0:sc1]
+        c0_, r0_ = bx1 - 1, by1 - 1  # 0-based first column/row of the box
+        sc0, sr0 = max(c0_, 0), max(r0_, 0)
+        sc1, sr1 = min(c0_ + bw, width), min(r0_ + bh, height)
+        if sc0 == c0_ and sr0 == r0_ and sc1 == c0_ + bw and sr1 == r0_ + bh:
+            canvas = img[sr0:sr1, sc0:sc1].astype(np.float32)  # inside the image: no padding needed
+        else:
+            canvas = np.zeros((bh, bw, channels), dtype=np.float32)
+            if sc1 > sc0 and sr1 > sr0:
+                canvas[sr0 - r0_ : sr1 - r0_, sc0 - c0_ : sc1 - c0_] = img[sr0:sr1, sc0:sc1]
         resized = cv2.resize(canvas, (size_px, size_px), interpolation=cv2.INTER_AREA)
-        out[k] = resized.reshape(size_px, size_px, channels)
+        out[j] = resized.reshape(size_px, size_px, channels)
     return out
 
 
@@ -184,18 +272,114 @@ def pyramid_scales(height_px: int, width_px: int, min_size_px: float, factor: fl
     return scales
 
 
-def generate_boxes(prob: np.ndarray, reg: np.ndarray, scale: float, threshold: float) -> np.ndarray:
-    """P-Net map cells with prob >= threshold -> rows (x1, y1, x2, y2, score, dx1, dy1, dx2, dy2)."""
+def generate_boxes(
+    prob: np.ndarray,
+    reg: np.ndarray,
+    scale: float,
+    threshold: float,
+    row_offset: int = 0,
+    col_offset: int = 0,
+) -> np.ndarray:
+    """P-Net map cells with prob >= threshold -> rows (x1, y1, x2, y2, score, dx1, dy1, dx2, dy2).
+
+    ``row_offset`` / ``col_offset``: the map's first cell in the full level's map (a band of the level).
+    """
     rows, cols = np.nonzero(prob >= threshold)
     if rows.size == 0:
         return np.zeros((0, 9))
+    score = prob[rows, cols]
+    offsets = reg[:, rows, cols].T
+    rows = rows + row_offset
+    cols = cols + col_offset
     x1 = np.trunc((PNET_STRIDE_PX * cols + 1) / scale)
     y1 = np.trunc((PNET_STRIDE_PX * rows + 1) / scale)
     x2 = np.trunc((PNET_STRIDE_PX * cols + PNET_CELL_PX) / scale)
     y2 = np.trunc((PNET_STRIDE_PX * rows + PNET_CELL_PX) / scale)
-    score = prob[rows, cols]
-    offsets = reg[:, rows, cols].T
     return np.column_stack([x1, y1, x2, y2, score, offsets])
+
+
+def pnet_map_size(level_px: int) -> int:
+    """P-Net output cells along one axis of a level (conv 3, ceil-mode pool 2/2, conv 3, conv 3)."""
+    return max(0, math.ceil((level_px - 2) / 2) - 4)
+
+
+def band_cells(
+    lo_px: float, hi_px: float, source_px: int, level_px: int, margin_px: float
+) -> tuple[int, int] | None:
+    """The P-Net cells (first, last) along one axis whose 12-px windows touch source pixels lo..hi.
+
+    The span is widened by ``margin_px`` each side (source pixels). A level pixel k covers source pixels
+    [k s, (k + 1) s) with s = source / level (OpenCV's resize scale); cell r reads level pixels 2r .. 2r + 11.
+    """
+    n_cells = pnet_map_size(level_px)
+    if n_cells == 0:
+        return None
+    step = source_px / level_px
+    a = (lo_px - margin_px) / step  # level coordinate of the span's start ...
+    b = (hi_px + 1.0 + margin_px) / step  # ... and end (exclusive)
+    first = max(0, math.floor((a - PNET_CELL_PX) / PNET_STRIDE_PX) + 1)
+    last = min(n_cells - 1, math.ceil(b / PNET_STRIDE_PX) - 1)
+    return (first, last) if last >= first else None
+
+
+def cells_to_level_span(first: int, last: int, level_px: int) -> tuple[int, int]:
+    """Level pixels [start, stop) that P-Net needs for cells first..last with exactly the full map's values.
+
+    The start is even (stride 2), and an interior stop leaves an even count for the first pooling, so no
+    pooling window is cut short; the last cell of the level takes the level to its end, as the full map does.
+    """
+    start = PNET_STRIDE_PX * first
+    stop = PNET_STRIDE_PX * last + PNET_CELL_PX
+    if last >= pnet_map_size(level_px) - 1 or stop >= level_px:
+        stop = level_px
+    return start, stop
+
+
+def area_level(
+    integral: np.ndarray,
+    level_hw: tuple[int, int],
+    rows: tuple[int, int],
+    cols: tuple[int, int],
+) -> np.ndarray:
+    """Rows [r0, r1) and columns [c0, c1) of the INTER_AREA resize of an image to level_hw, as uint8.
+
+    ``integral`` is ``cv2.integral`` of the uint8 image (H + 1 x W + 1). The area average of a level pixel is
+    the integral over its source rectangle; the integral image is bilinear inside each source pixel, so its
+    bilinear interpolation at the rectangle's corners is exact. The result equals OpenCV's INTER_AREA of the
+    whole image, cut to the band, up to float rounding (OpenCV's float32 weights: now and then, about 1 level
+    pixel in 10^4, one grey apart).
+    """
+    height, width = integral.shape[0] - 1, integral.shape[1] - 1
+    hs, ws = level_hw
+    sy, sx = height / hs, width / ws
+
+    def corners(start: int, stop: int, step: float, size: int) -> tuple[np.ndarray, np.ndarray]:
+        pos = np.minimum(np.arange(start, stop + 1, dtype=np.float64) * step, float(size))
+        idx = np.minimum(np.floor(pos).astype(np.intp), size - 1)
+        return idx, pos - idx
+
+    iy, fy = corners(rows[0], rows[1], sy, height)
+    ix, fx = corners(cols[0], cols[1], sx, width)
+    area = _box_integrals(integral, iy, fy, ix, fx)
+    # round half to even and saturate, as OpenCV's INTER_AREA does for uint8 (area >= 0 up to rounding)
+    return cv2.convertScaleAbs(area, alpha=1.0 / (sy * sx)).reshape(area.shape)
+
+
+def _box_integrals(
+    integral: np.ndarray, iy: np.ndarray, fy: np.ndarray, ix: np.ndarray, fx: np.ndarray
+) -> np.ndarray:
+    """Integrals over the cells of a grid with corners at rows iy + fy and columns ix + fx (float64).
+
+    The integral image is bilinear inside each pixel, so interpolating it bilinearly is exact.
+    """
+    extra = (1,) * (integral.ndim - 2)  # a channel axis for colour images
+    c_lo, c_hi = int(ix[0]), int(ix[-1]) + 2
+    upper = integral[iy, c_lo:c_hi].astype(np.float64)  # whole rows first (contiguous copies) ...
+    upper += (integral[iy + 1, c_lo:c_hi] - upper) * fy.reshape(-1, 1, *extra)
+    jx = ix - c_lo
+    grid = upper[:, jx]  # ... then the columns: (rows + 1) x (cols + 1) corner integrals
+    grid += (upper[:, jx + 1] - grid) * fx.reshape(1, -1, *extra)
+    return grid[1:, 1:] - grid[:-1, 1:] - grid[1:, :-1] + grid[:-1, :-1]
 
 
 # --------------------------------------------------------------------------------------------------- runtime
@@ -252,12 +436,18 @@ class Cascade:
         thresholds: Sequence[float] | None = None,
         factor: float | None = None,
         intra_op_threads: int = 1,
+        stripe_band: bool | None = None,
+        band_margin: float | None = None,
     ) -> None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         defaults = read_settings(folder)
         min_size_px = float(defaults["min_size_px"] if min_size_px is None else min_size_px)
         thresholds = tuple(defaults["thresholds"] if thresholds is None else thresholds)
         factor = float(defaults["factor"] if factor is None else factor)
+        stripe_band = bool(defaults["stripe_band"] if stripe_band is None else stripe_band)
+        band_margin = float(defaults["band_margin"] if band_margin is None else band_margin)
+        if not 0.0 <= band_margin <= 10.0:
+            raise InputError(f"band_margin must lie in [0, 10] window sides, got {band_margin}")
         if len(thresholds) != 3:
             raise InputError(f"thresholds must be 3 values (P R O), got {list(thresholds)}")
         if min_size_px < PNET_CELL_PX:
@@ -268,6 +458,10 @@ class Cascade:
         self.min_size_px = float(min_size_px)
         self.thresholds = tuple(float(t) for t in thresholds)
         self.factor = float(factor)
+        self.stripe_band = stripe_band
+        self.band_margin = band_margin
+        self.band_settings = BandSettings()
+        self.last_band: StripeBand | None = None  # the band the last stage1 used (None: whole image)
         self.pnet, self.rnet, self.onet = (_Net(folder / f"{s}.onnx", intra_op_threads) for s in STAGES)
         self.channels = self.pnet.channels
         if {self.rnet.channels, self.onet.channels} != {self.channels}:
@@ -288,16 +482,50 @@ class Cascade:
             return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
         return image
 
-    def stage1(self, image: np.ndarray) -> np.ndarray:
-        """P-Net over the pyramid -> calibrated, squared, fixed boxes (N x 5: x1 y1 x2 y2 score, 1-based)."""
+    def find_band(self, image: np.ndarray) -> StripeBand | None:
+        """The laser stripe's span in a prepared image (None: no stripe found, or the option is off)."""
+        if not self.stripe_band or image.shape[0] < 2:
+            return None
+        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        return find_stripe_band(np.asarray(grey, dtype=np.uint8), self.band_settings)
+
+    def stage1(
+        self, image: np.ndarray, band: StripeBand | bool | None = True, integral: np.ndarray | None = None
+    ) -> np.ndarray:
+        """P-Net over the pyramid -> calibrated, squared, fixed boxes (N x 5: x1 y1 x2 y2 score, 1-based).
+
+        With ``stripe_band`` on, each level is resampled and scanned only where a window can touch the
+        stripe (``band``: True finds it here, a StripeBand is used as given, None scans the whole image).
+        The pyramid scales, the cells' values and the box arithmetic are those of the whole image.
+        ``integral``: ``cv2.integral(image)`` if the caller has it.
+        """
+        if band is True:
+            band = self.find_band(image)
+        elif band is False:
+            band = None
+        self.last_band = band
         height, width = image.shape[:2]
         found: list[np.ndarray] = []
+        if band is not None and integral is None:
+            integral = cv2.integral(image)
         for scale in pyramid_scales(height, width, self.min_size_px, self.factor):
             hs, ws = math.ceil(height * scale), math.ceil(width * scale)
-            level = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
-            level = level.reshape(hs, ws, -1)
+            if band is None or integral is None:
+                level = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
+                r_first = c_first = 0
+            else:
+                margin = self.band_margin * PNET_CELL_PX / scale
+                r_cells = band_cells(band.row0, band.row1, height, hs, margin)
+                c_cells = band_cells(band.col0, band.col1, width, ws, margin)
+                if r_cells is None or c_cells is None:
+                    continue
+                rows = cells_to_level_span(*r_cells, hs)
+                cols = cells_to_level_span(*c_cells, ws)
+                level = area_level(integral, (hs, ws), rows, cols)
+                r_first, c_first = r_cells[0], c_cells[0]
+            level = level.reshape(level.shape[0], level.shape[1], -1)
             prob, reg = self.pnet.run(normalise(level[None]))[:2]
-            boxes = generate_boxes(prob[0, 1], reg[0], scale, self.thresholds[0])
+            boxes = generate_boxes(prob[0, 1], reg[0], scale, self.thresholds[0], r_first, c_first)
             if boxes.shape[0]:
                 boxes = boxes[nms(boxes[:, :4], boxes[:, 4], 0.5, "Union")]
                 found.append(boxes)
@@ -308,11 +536,11 @@ class Cascade:
         calibrated = regress(boxes[:, :4], boxes[:, 5:9], plus_one=False)
         return np.column_stack([fix_boxes(square_boxes(calibrated)), boxes[:, 4]])
 
-    def stage2(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    def stage2(self, image: np.ndarray, boxes: np.ndarray, integral: np.ndarray | None = None) -> np.ndarray:
         """R-Net on one batch of 24 x 24 crops -> regressed, squared boxes (N x 5, 1-based, not yet fixed)."""
         if boxes.shape[0] == 0:
             return np.zeros((0, 5))
-        prob, reg = self.rnet.run(normalise(crop_patches(image, boxes, 24)))[:2]
+        prob, reg = self.rnet.run(normalise(crop_patches(image, boxes, 24, integral)))[:2]
         score = prob[:, 1]
         keep = score > self.thresholds[1]
         kept, score, reg = boxes[keep, :4], score[keep], reg[keep]
@@ -320,12 +548,14 @@ class Cascade:
         kept, score, reg = kept[order], score[order], reg[order]
         return np.column_stack([square_boxes(regress(kept, reg, plus_one=True)), score])
 
-    def stage3(self, image: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def stage3(
+        self, image: np.ndarray, boxes: np.ndarray, integral: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """O-Net on one batch of 48 x 48 crops -> final boxes (N x 5, 1-based) and key points (N x 5 x 2)."""
         if boxes.shape[0] == 0:
             return np.zeros((0, 5)), (np.zeros((0, 5, 2)) if self.onet.has_landmarks else None)
         fixed = fix_boxes(boxes[:, :4])
-        out = self.onet.run(normalise(crop_patches(image, fixed, 48)))
+        out = self.onet.run(normalise(crop_patches(image, fixed, 48, integral)))
         prob, reg = out[0], out[1]
         score = prob[:, 1]
         keep = score > self.thresholds[2]
@@ -347,8 +577,43 @@ class Cascade:
 
     def detect(self, image_u8: np.ndarray) -> list[Detection]:
         """Detections in 0-based pixels, highest score first."""
+        return self._detect(self.prepare(image_u8), True)
+
+    def detect_in(
+        self, image_u8: np.ndarray, region_px: tuple[float, float, float, float]
+    ) -> list[Detection]:
+        """Detections whose P-Net windows can touch ``region_px`` (x1, y1, x2, y2, 0-based, inclusive).
+
+        For a search already narrowed down, e.g. where a box seen by the other camera of a stereo pair can
+        appear (pipeline.py). The whole cascade runs as in :meth:`detect`, on the same pyramid, with P-Net
+        restricted to the region (to the laser stripe inside it with ``stripe_band``; the whole region when
+        no stripe is found there).
+        """
         image = self.prepare(image_u8)
-        boxes, points = self.stage3(image, self.stage2(image, self.stage1(image)))
+        height, width = image.shape[:2]
+        x1, y1 = max(0, math.floor(region_px[0])), max(0, math.floor(region_px[1]))
+        x2, y2 = min(width - 1, math.ceil(region_px[2])), min(height - 1, math.ceil(region_px[3]))
+        if x2 < x1 or y2 < y1:
+            return []
+        band = StripeBand(row0=y1, row1=y2, col0=x1, col1=x2, threshold_grey=0.0, groups_used=0)
+        if self.stripe_band and y2 > y1:
+            grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+            crop = np.asarray(grey[y1 : y2 + 1, x1 : x2 + 1], dtype=np.uint8)
+            local = find_stripe_band(crop, self.band_settings)
+            if local is not None:
+                band = replace(
+                    local,
+                    row0=local.row0 + y1,
+                    row1=local.row1 + y1,
+                    col0=local.col0 + x1,
+                    col1=local.col1 + x1,
+                )
+        return self._detect(image, band)
+
+    def _detect(self, image: np.ndarray, band: StripeBand | bool | None) -> list[Detection]:
+        integral = cv2.integral(image)  # shared: banded pyramid levels and the R-Net / O-Net crops
+        boxes = self.stage2(image, self.stage1(image, band, integral), integral)
+        boxes, points = self.stage3(image, boxes, integral)
         result: list[Detection] = []
         for k in range(boxes.shape[0]):
             x1, y1, x2, y2 = (float(v) - 1.0 for v in boxes[k, :4])

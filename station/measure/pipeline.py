@@ -73,7 +73,12 @@ class DetectionLike(Protocol):
 
 
 class Detector(Protocol):
-    """The coarse stage: ``Cascade.detect(image) -> list[Detection]``."""
+    """The coarse stage: ``Cascade.detect(image) -> list[Detection]``.
+
+    A detector may also offer ``detect_in(image, region_px)`` (the cascade does): the same detection with
+    the search restricted to a region. The pipeline then searches the right image only where the left box
+    can appear (``PipelineSettings.stereo_search``).
+    """
 
     def detect(self, image_u8: NDArray[np.uint8]) -> Sequence[DetectionLike]: ...
 
@@ -94,6 +99,7 @@ class PipelineSettings:
     mono_agree_px: float = 0.7  # a single-camera (ray x laser plane) point must land this near a centre
     one_sided: bool = True  # "ours": a bead found in one image only is searched for in the other's band
     min_confidence: float = 0.1  # below this a section is reported as not measured ("low_confidence")
+    stereo_search: bool = True  # right image: search only the left box's epipolar band (whole image if none)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -289,7 +295,7 @@ class BeadMeasurer:
         clock = _Clock()
         det_l = _best(self.detector.detect(left), cfg.min_score)
         clock.lap("detect_left")
-        det_r = _best(self.detector.detect(right), cfg.min_score)
+        det_r = self._detect_right(right, det_l)
         clock.lap("detect_right")
         result = SectionResult(detected=False, method=cfg.method, timing_ms=clock.timing_ms)
         one_sided: list[str] = []
@@ -402,6 +408,24 @@ class BeadMeasurer:
         return self._finish(result, kp_mm, pix_l, pix_r, section, flags, score, clock, quality)
 
     # ---------------------------------------------------------------------------------------- pieces
+
+    def _detect_right(self, right: NDArray[np.uint8], det_l: DetectionLike | None) -> DetectionLike | None:
+        """The right image's best detection: first where the left box can appear (its epipolar band over the
+        working depths, ``_transfer_box``), then, if nothing is found there, in the whole image.
+
+        The bead seen on the left can only be imaged in that band, so the narrowed search finds it at a
+        fraction of the cost; searching the rest of the image only on a miss keeps every right detection
+        the whole-image search would have made for a pair whose left side was missed or wrong.
+        """
+        cfg = self.settings
+        detect_in = getattr(self.detector, "detect_in", None)
+        if cfg.stereo_search and det_l is not None and detect_in is not None:
+            region = self._transfer_box(det_l.box_px, "left")
+            if region is not None:
+                found = _best(detect_in(right, region), cfg.min_score)
+                if found is not None:
+                    return found
+        return _best(self.detector.detect(right), cfg.min_score)
 
     def _stripe_flags(self, curve_l: StripeCurve, curve_r: StripeCurve) -> list[str]:
         cfg = self.settings

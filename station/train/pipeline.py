@@ -28,7 +28,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from station.errors import InputError
-from station.measure.mtcnn import Cascade, fix_boxes
+from station.measure.mtcnn import DEFAULT_BAND_MARGIN, Cascade, fix_boxes
 from station.train.evaluate import evaluate_cascade
 from station.train.export import export_onnx
 from station.train.fit import FitConfig, fit, split
@@ -324,7 +324,13 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
                 "history": [asdict(h) for h in result.history],
             }
             cache.store(stage, upstream, models_dir, stages[stage])
-        settings = {"min_size_px": min_size, "thresholds": list(config.thresholds), "factor": 0.709}
+        settings = {
+            "min_size_px": min_size,
+            "thresholds": list(config.thresholds),
+            "factor": 0.709,
+            "stripe_band": True,  # bead models: P-Net only where a window can touch the laser stripe
+            "band_margin": DEFAULT_BAND_MARGIN,
+        }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}
         if config.eval_pairs > 0:

@@ -1,0 +1,121 @@
+"""Where the laser stripe lies in an image: the row and column span of its bright pixels.
+
+Why: a bead box always contains laser-stripe pixels (the substrate toes D and E lie on the stripe), so a
+P-Net window that cannot touch the stripe cannot become a bead. The cascade's ``stripe_band`` option runs
+P-Net only on the pyramid rows and columns whose windows can reach the span found here (mtcnn.py).
+
+The search is cheap (about 1 ms on a 1280 x 1024 image). The image is reduced to groups of 4 columns (a
+group is lit when any of its columns is), so a steep stripe narrower than a group is not lost. A pixel counts
+as stripe when it and the pixel below it are above the noise floor (background median + ``sigma_k`` robust
+sigmas, at least ``min_contrast_grey`` above the background), which drops single-pixel speckle; and only
+when the next group, row or diagonal neighbour is stripe too, which drops small isolated glints (a stripe
+runs on in some direction). The span is that of the remaining pixels.
+
+Dim parts of the stripe (black glue on the bead) may be missed; the toes on the substrate are what matters,
+and the caller adds a margin of at least a window's size. Works for any orientation (each column group
+contributes the top and bottom of its stripe pixels) and for a stripe broken into pieces (each piece
+counts). Returns ``None`` when nothing stripe-like is found; the caller decides what then (the cascade
+scans the whole image).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class StripeBand:
+    """The stripe's bounding span in 0-based pixels, inclusive: rows row0..row1, columns col0..col1."""
+
+    row0: int
+    row1: int
+    col0: int
+    col1: int
+    threshold_grey: float
+    groups_used: int
+
+    @property
+    def height_px(self) -> int:
+        return self.row1 - self.row0 + 1
+
+    @property
+    def width_px(self) -> int:
+        return self.col1 - self.col0 + 1
+
+
+GROUP_PX = 4  # columns per group: four bool bytes are tested at once as one uint32
+
+
+@dataclass(frozen=True)
+class BandSettings:
+    sigma_k: float = 8.0  # noise floor: background median + this many robust sigmas ...
+    min_contrast_grey: float = 20.0  # ... but at least this far above the background
+    min_pixels: int = 6  # fewer stripe pixels (of the 4-column groups) than this: no stripe
+    sample_step_px: int = 8  # background statistics from every 8th row and column
+
+
+def noise_floor(image: NDArray[np.uint8], settings: BandSettings) -> tuple[float, float]:
+    """Background median and robust sigma (1.4826 MAD) of a sparse sample, from its grey histogram."""
+    step = settings.sample_step_px
+    hist = np.bincount(image[::step, ::step].ravel(), minlength=256).astype(np.float64)
+    half = 0.5 * hist.sum()
+    median = int(np.searchsorted(np.cumsum(hist), half))
+    grey = np.arange(256)
+    dev = np.abs(grey - median)
+    dev_hist = np.bincount(dev, weights=hist, minlength=256)
+    mad = int(np.searchsorted(np.cumsum(dev_hist), half))
+    return float(median), max(1.4826 * mad, 0.5)
+
+
+def _group_any(above: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """H x ceil(W / 4): is any of each group of 4 columns set (4 bool bytes read as one uint32)."""
+    width = above.shape[1]
+    full = width - width % GROUP_PX
+    parts = []
+    if full:
+        block = np.ascontiguousarray(above[:, :full])
+        parts.append(block.view(np.uint32) != 0)
+    if full < width:
+        parts.append(above[:, full:].any(axis=1, keepdims=True))
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+
+
+def find_stripe_band(image: NDArray[np.uint8], settings: BandSettings | None = None) -> StripeBand | None:
+    """The stripe's row and column span, or None when no stripe is found (empty, dark, flat or noise)."""
+    cfg = settings or BandSettings()
+    if image.ndim != 2 or image.shape[0] < 2 or image.shape[1] < 1 or image.dtype != np.uint8:
+        raise ValueError(f"expected a uint8 mono H x W image with H >= 2, got {image.dtype} {image.shape}")
+    height, width = image.shape
+    median, sigma = noise_floor(image, cfg)
+    threshold = median + max(cfg.sigma_k * sigma, cfg.min_contrast_grey)
+    if threshold >= 255.0:
+        return None  # a saturated or very noisy frame: nothing can stand out as a stripe
+    grouped = _group_any(image > threshold)
+    mask = grouped[:-1] & grouped[1:]  # two rows in a row: speckle is one pixel tall
+    rows_any = np.nonzero(mask.any(axis=1))[0]
+    if rows_any.size == 0:
+        return None
+    r0, r1 = max(0, int(rows_any[0]) - 1), int(rows_any[-1]) + 2
+    part = mask[r0:r1]
+    near = np.zeros_like(part)  # the pixel above or below is stripe ...
+    near[1:] |= part[:-1]
+    near[:-1] |= part[1:]
+    column = part | near  # ... or one in the column group to the left or right (incl. diagonals)
+    near[:, 1:] |= column[:, :-1]
+    near[:, :-1] |= column[:, 1:]
+    supported = part & near
+    if int(np.count_nonzero(supported)) < cfg.min_pixels:
+        return None
+    rows = np.nonzero(supported.any(axis=1))[0] + r0
+    groups = np.nonzero(supported.any(axis=0))[0]
+    return StripeBand(
+        row0=int(rows[0]),
+        row1=int(min(height - 1, rows[-1] + 1)),  # +1: a stripe pixel's pair partner below it
+        col0=int(groups[0] * GROUP_PX),
+        col1=int(min(width - 1, (groups[-1] + 1) * GROUP_PX - 1)),
+        threshold_grey=float(threshold),
+        groups_used=int(groups.size),
+    )

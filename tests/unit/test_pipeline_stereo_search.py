@@ -1,0 +1,121 @@
+"""The right image is searched first where the left box can appear (PipelineSettings.stereo_search)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from simulators.optics import render_random_section
+from station.bench.synthetic import PerturbedTruthDetector, render_synthetic
+from station.measure.mtcnn import Cascade
+from station.measure.pipeline import BeadMeasurer, PipelineSettings
+
+
+class RegionSpy:
+    """A detector with ``detect_in`` that records its calls; the region search finds if ``region_finds``."""
+
+    def __init__(self, inner: PerturbedTruthDetector, region_finds: bool) -> None:
+        self.inner = inner
+        self.region_finds = region_finds
+        self.calls: list[tuple[str, Any]] = []
+
+    def detect(self, image: np.ndarray) -> Any:
+        self.calls.append(("detect", None))
+        return self.inner.detect(image)
+
+    def detect_in(self, image: np.ndarray, region_px: tuple[float, float, float, float]) -> Any:
+        self.calls.append(("detect_in", region_px))
+        return self.inner.detect(image) if self.region_finds else []
+
+
+@pytest.fixture(scope="module")
+def pair():  # type: ignore[no-untyped-def]
+    return render_synthetic(41, width_mm=6.0, height_mm=1.5, shape="parabolic", centre_mm=1.0)
+
+
+def _spy(pair, region_finds: bool) -> RegionSpy:  # type: ignore[no-untyped-def]
+    det = PerturbedTruthDetector(sigma_px=1.0, seed=0)
+    det.prime(pair.left, pair.truth["keypoints_left_px"], pair.truth["bbox_left_px"])
+    det.prime(pair.right, pair.truth["keypoints_right_px"], pair.truth["bbox_right_px"])
+    return RegionSpy(det, region_finds)
+
+
+def test_the_right_search_region_holds_the_true_right_box_and_skips_the_whole_image(pair) -> None:  # type: ignore[no-untyped-def]
+    spy = _spy(pair, region_finds=True)
+    res = BeadMeasurer(pair.stereo, spy).measure(pair.left, pair.right)
+    assert res.detected
+    assert [c[0] for c in spy.calls] == ["detect", "detect_in"]
+    x1, y1, x2, y2 = spy.calls[1][1]
+    bx1, by1, bx2, by2 = pair.truth["bbox_right_px"]
+    assert x1 <= bx1 and y1 <= by1 and x2 >= bx2 and y2 >= by2
+
+
+def test_a_miss_in_the_region_falls_back_to_the_whole_right_image(pair) -> None:  # type: ignore[no-untyped-def]
+    spy = _spy(pair, region_finds=False)
+    res = BeadMeasurer(pair.stereo, spy).measure(pair.left, pair.right)
+    assert [c[0] for c in spy.calls] == ["detect", "detect_in", "detect"]
+    assert res.detected and "one_side_detected" not in res.flags
+
+
+def test_switched_off_or_without_detect_in_the_whole_image_is_searched(pair) -> None:  # type: ignore[no-untyped-def]
+    spy = _spy(pair, region_finds=True)
+    BeadMeasurer(pair.stereo, spy, PipelineSettings(stereo_search=False)).measure(pair.left, pair.right)
+    assert [c[0] for c in spy.calls] == ["detect", "detect"]
+    plain = _spy(pair, region_finds=True).inner  # PerturbedTruthDetector has no detect_in
+    assert BeadMeasurer(pair.stereo, plain).measure(pair.left, pair.right).detected
+
+
+def test_cascade_detect_in_keeps_to_windows_that_touch_the_region(tmp_path: Path) -> None:
+    from tests.unit.test_mtcnn_cascade import _constant_models  # nets that fire on every window
+
+    cascade = Cascade(_constant_models(tmp_path, 1, [0.5] * 10), min_size_px=24, stripe_band=False)
+    image = np.full((200, 260), 40, np.uint8)
+    region = (150.0, 60.0, 170.0, 75.0)
+    found = cascade.detect_in(image, region)
+    assert found
+    for det in found:  # zero box offsets: the final boxes are P-Net windows, squared
+        x1, y1, x2, y2 = det.box_px
+        # within the band margin (half a window) of the region; the MATLAB box of a cell lies up to about
+        # 1/scale (a tenth of the window) right of and below the pixels the cell actually reads
+        reach = 0.5 * (x2 - x1 + 1) + 0.15 * (x2 - x1 + 1)
+        assert x2 >= region[0] - reach and x1 <= region[2] + reach
+        assert y2 >= region[1] - reach and y1 <= region[3] + reach
+    centres = [(d.box_px[0] + d.box_px[2]) / 2 for d in cascade.detect(image)]
+    assert min(centres) < 100.0  # the whole image has windows far from the region
+    assert cascade.detect_in(image, (2000.0, 10.0, 2100.0, 20.0)) == []  # outside the image
+
+
+def test_cascade_detect_in_the_box_region_finds_the_whole_image_detection() -> None:
+    cascade = Cascade()
+    for seed in range(881230, 881240):
+        pair = render_random_section(seed, glue="white", bead_present=True)
+        whole = cascade.detect(pair.right)
+        if whole:
+            break
+    else:
+        pytest.fail("the shipped models found no bead in 10 white-glue renders")
+    x1, y1, x2, y2 = whole[0].box_px
+    inside = cascade.detect_in(pair.right, (x1 - 20, y1 - 200, x2 + 20, y2 + 200))
+    assert inside and np.allclose(inside[0].box_px, whole[0].box_px, atol=1e-3)
+    assert cascade.detect_in(pair.right, (0, 0, 60, 60)) == []
+
+
+@pytest.mark.parametrize("seed", [882001, 882002])
+def test_stereo_search_measures_what_the_whole_image_search_measures(seed: int) -> None:
+    cascade = Cascade()
+    pair = render_random_section(seed, glue=("white", "blue", "black")[seed % 3], bead_present=True)
+    results = [
+        BeadMeasurer(pair.stereo, cascade, PipelineSettings(stereo_search=flag)).measure(
+            pair.left, pair.right
+        )
+        for flag in (True, False)
+    ]
+    a, b = results
+    assert a.detected == b.detected
+    assert a.detections.get("right") == b.detections.get("right")
+    if a.detected:
+        assert a.width_mm == pytest.approx(b.width_mm, abs=1e-9)
+        assert a.height_mm == pytest.approx(b.height_mm, abs=1e-9)
