@@ -136,8 +136,9 @@ class Seam:
 
     segments: tuple[Segment, ...]
 
-    @property
+    @functools.cached_property
     def length_mm(self) -> float:
+        """Total arclength (cached: every height-field evaluation asks for it)."""
         return float(sum(s.length_mm for s in self.segments))
 
     def point(self, s_mm: float) -> tuple[FloatArray, FloatArray]:
@@ -182,14 +183,29 @@ class Seam:
         """
         x = np.asarray(x, dtype=np.float64).reshape(-1)
         y = np.asarray(y, dtype=np.float64).reshape(-1)
-        n = len(self.segments)
-        if n == 1:
+        if len(self.segments) == 1:
             return SegmentPlan.from_index(np.zeros(len(x), dtype=np.int64))
-        dist = np.stack([_segment_closest(seg, b[0], x, y)[0] for seg, b in zip(self.segments, self._bounds)])
-        part = np.partition(dist, 1, axis=0)
-        k = np.argmin(dist, axis=0)
+        # Distances to every segment, except where its bound (midpoint distance - L/2) already puts it out
+        # of reach of the best; those keep the bound (a lower bound is safe for the runner-up test).
+        slack = 2.0 * np.asarray(radius_mm, dtype=np.float64).reshape(-1) + PLAN_MARGIN_MM
+        centre = [_hypot(x - cx, y - cy) for _, cx, cy, _ in self._bounds]
+        upper = np.minimum.reduce(centre)
+        best = np.full(len(x), np.inf)
+        second = np.full(len(x), np.inf)
+        k = np.full(len(x), -1, dtype=np.int64)
+        for j, (seg, (start, _, _, half)) in enumerate(zip(self.segments, self._bounds, strict=True)):
+            dist = centre[j] - half
+            need = np.flatnonzero(dist <= upper + slack)
+            if len(need) == len(x):
+                dist = _segment_closest(seg, start, x, y)[0]
+            elif len(need):
+                dist[need] = _segment_closest(seg, start, x[need], y[need])[0]
+            closer = dist < best
+            second = np.where(closer, best, np.minimum(second, dist))
+            best = np.where(closer, dist, best)
+            k = np.where(closer, j, k)
         # margin far above the rounding of the distances (~1e-13 mm) and of the bracket's points
-        sure = part[0] + 2.0 * np.asarray(radius_mm).reshape(-1) + PLAN_MARGIN_MM < part[1]
+        sure = best + slack < second
         return SegmentPlan.from_index(np.where(sure, k, -1))
 
     def closest(
@@ -239,8 +255,9 @@ class Seam:
             flat_k[sel] = k
         return best_s, best_d
 
-
-    def _closest_planned(self, x: FloatArray, y: FloatArray, plan: SegmentPlan) -> tuple[FloatArray, FloatArray]:
+    def _closest_planned(
+        self, x: FloatArray, y: FloatArray, plan: SegmentPlan
+    ) -> tuple[FloatArray, FloatArray]:
         if len(plan.groups) == 1 and plan.groups[0][1] is None:
             k = plan.groups[0][0]
             if k >= 0:
@@ -272,10 +289,13 @@ class SegmentPlan:
 
     @staticmethod
     def from_index(index: NDArray[np.int64]) -> SegmentPlan:
-        ks = np.unique(index)
-        if len(ks) <= 1:
-            return SegmentPlan(index, ((int(ks[0]) if len(ks) else -1, None),))
-        return SegmentPlan(index, tuple((int(k), np.flatnonzero(index == k)) for k in ks))
+        if len(index) == 0:
+            return SegmentPlan(index, ((-1, None),))
+        lo, hi = int(index.min()), int(index.max())
+        if lo == hi:  # the usual case: one segment for every row
+            return SegmentPlan(index, ((lo, None),))
+        groups = ((k, np.flatnonzero(index == k)) for k in range(lo, hi + 1))
+        return SegmentPlan(index, tuple((k, rows) for k, rows in groups if len(rows)))
 
     def take(self, rows: NDArray[np.intp]) -> SegmentPlan:
         """The plan of a subset (or a repetition) of the rows."""
@@ -301,7 +321,7 @@ def _segment_closest(
         ty = (seg.end_xy[1] - ay) / length
         px, py = x - ax, y - ay
         along = px * tx + py * ty
-        proj = np.clip(along, 0.0, length)
+        proj = np.minimum(np.maximum(along, 0.0), length)  # np.clip, without its Python-level dispatch
         cross = tx * py - ty * px
         # Pythagoras: |cross| inside the segment (along == proj), the distance to the nearer end beyond it
         beyond = along - proj
@@ -420,6 +440,48 @@ def _variation_arrays(
     return rate, phase, amps
 
 
+def interp_many(x: FloatArray, xp: FloatArray, fps: tuple[FloatArray, ...]) -> tuple[FloatArray, ...]:
+    """``np.interp(x, xp, fp)`` for several ``fp`` on the same increasing ``xp`` (at least two nodes, no nan),
+    with one search instead of one per ``fp``.
+
+    Bit for bit numpy's formula: ``fp[j]`` where x equals node j (and left of / right of the nodes the end
+    values), else ``slope[j] * (x - xp[j]) + fp[j]`` with ``slope[j] = (fp[j+1] - fp[j]) / (xp[j+1] - xp[j])``
+    and ``xp[j] <= x < xp[j+1]``.
+    """
+    n = len(xp)
+    j = np.searchsorted(xp, x, side="right") - 1
+    left = j < 0
+    right = x >= xp[-1]
+    np.clip(j, 0, n - 2, out=j)
+    x0 = xp[j]
+    dx = x - x0
+    at_node = dx == 0.0
+    dxp = xp[1:] - xp[:-1]
+    out = []
+    for fp in fps:
+        fp = np.asarray(fp, dtype=np.float64)
+        y0 = fp[j]
+        r = ((fp[1:] - fp[:-1]) / dxp)[j] * dx + y0
+        r = np.where(at_node | left, y0, r)
+        r = np.where(right, fp[-1], r)
+        out.append(r)
+    return tuple(out)
+
+
+@functools.lru_cache(maxsize=256)
+def _max_reach_mm(
+    width_mm: float,
+    width_variation: tuple[tuple[float, float, float], ...],
+    lateral_offset_mm: float,
+    defects: tuple[Defect, ...],
+) -> float:
+    """``Bead.max_reach_mm``, cached outside the instance (asked on every height-field evaluation)."""
+    amp = 1.0 + sum(abs(a) for a, _, _ in width_variation)
+    blob = math.prod(1.0 + abs(d.magnitude) for d in defects if d.kind == "blob")
+    shift = abs(lateral_offset_mm) + sum(abs(d.magnitude) for d in defects if d.kind == "offset")
+    return width_mm / 2.0 * amp * blob + shift
+
+
 @dataclass(frozen=True)
 class Bead:
     """A glue bead along the seam: family, nominal width/height, smooth variation, defects, optics kind."""
@@ -513,12 +575,7 @@ class Bead:
 
     def max_reach_mm(self) -> float:
         """Upper bound of the lateral distance from the seam at which the bead can have material."""
-        amp = 1.0 + sum(abs(a) for a, _, _ in self.width_variation)
-        blob = self._blob_factor()
-        shift = abs(self.lateral_offset_mm) + sum(
-            abs(d.magnitude) for d in self.defects if d.kind == "offset"
-        )
-        return self.width_mm / 2.0 * amp * blob + shift
+        return _max_reach_mm(self.width_mm, self.width_variation, self.lateral_offset_mm, self.defects)
 
     def edge_distance_mm(self, s: FloatArray, d: FloatArray, seam_length_mm: float) -> FloatArray:
         """Signed in-plane distance to the nearer toe (mm, > 0 on the bead); -inf where there is no bead."""
@@ -540,7 +597,8 @@ class Bead:
         lo, hi = float(sa.min()), float(sa.max())
         nodes = np.linspace(lo, hi, max(math.ceil((hi - lo) / step_mm) + 1, 2))
         w, h, off = self.profile_at(nodes, seam_length_mm)
-        return np.interp(sa, nodes, w), np.interp(sa, nodes, h), np.interp(sa, nodes, off)
+        iw, ih, ioff = interp_many(sa, nodes, (w, h, off))
+        return iw, ih, ioff
 
     def thickness_and_edge(
         self, s: FloatArray, d: FloatArray, seam_length_mm: float, profile_step_mm: float | None = None
@@ -601,14 +659,14 @@ class Part:
         object.__setattr__(self, "part2base", np.asarray(self.part2base, dtype=np.float64).reshape(4, 4))
 
     def bead_thickness(self, x: FloatArray, y: FloatArray, plan: SegmentPlan | None = None) -> FloatArray:
-        """Glue thickness (mm, along part z): the bead and any stray blobs (``plan``: see ``Seam.closest``)."""
+        """Glue thickness (mm, along part z): the bead and any stray blobs (``plan``: ``Seam.closest``)."""
         out = np.zeros(np.shape(x))
         if self.bead is not None:
             s, d = self.seam.closest(x, y, plan)
             near = np.abs(d) < self.bead.max_reach_mm()
-            if np.all(near):
+            if near.all():
                 out = self.bead.thickness(s, d, self.seam.length_mm)
-            elif np.any(near):
+            elif near.any():
                 out[near] = self.bead.thickness(s[near], d[near], self.seam.length_mm)
         for blob in self.blobs:
             out = np.maximum(out, blob.thickness(x, y))
@@ -657,7 +715,7 @@ class Part:
     def surface_z(
         self, x: FloatArray, y: FloatArray, plan: SegmentPlan | None = None
     ) -> tuple[FloatArray, FloatArray]:
-        """(surface z, bead thickness) at part (x, y): substrate plus bead (``plan``: see ``Seam.closest``)."""
+        """(surface z, bead thickness) at part (x, y): substrate plus bead (``plan``: ``Seam.closest``)."""
         b = self.bead_thickness(x, y, plan)
         return self.substrate.height_mm(x, y) + b, b
 

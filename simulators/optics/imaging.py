@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 
 import cv2
 import numpy as np
@@ -38,10 +39,39 @@ def _normal_lut() -> F32:
     return as_f32(ndtri((np.arange(65536) + 0.5) / 65536.0))
 
 
+def uniform_u16(rng: np.random.Generator, shape: tuple[int, ...]) -> NDArray[np.uint16]:
+    """``rng.integers(0, 65536, size=shape, dtype=np.uint16)``: the same numbers and the same generator
+    state afterwards, about 4x faster for PCG64 (numpy's default generator).
+
+    For the full 16-bit range numpy splits each 32-bit draw into two 16-bit values (low half first), and
+    PCG64 splits each 64-bit output into two 32-bit draws (low half first, the high half kept for the next
+    draw): the stream is the raw 64-bit outputs read as little-endian uint16, which ``random_raw`` gives
+    in bulk. A 32-bit half kept from an earlier draw comes first, and a half left over is kept again.
+    """
+    bg = rng.bit_generator
+    n = math.prod(shape)
+    if type(bg) is not np.random.PCG64 or sys.byteorder != "little" or n < 64:
+        out: NDArray[np.uint16] = rng.integers(0, 65536, size=shape, dtype=np.uint16)
+        return out
+    state = bg.state
+    n32 = (n + 1) // 2  # 32-bit draws numpy takes (the odd last value's spare half is dropped)
+    head = [np.uint32(state["uinteger"])] if state["has_uint32"] else []
+    n_raw32 = n32 - len(head)
+    raw = bg.random_raw((n_raw32 + 1) // 2).view(np.uint32)
+    draws = np.concatenate([np.asarray(head, np.uint32), raw[:n_raw32]]) if head else raw
+    after = bg.state
+    after["has_uint32"] = int(len(raw) > n_raw32)  # odd count: the last output's high half is kept
+    # numpy leaves the last high half in the buffer field even once it is used: so do we
+    after["uinteger"] = int(raw[-1]) if len(raw) else state["uinteger"]
+    bg.state = after
+    out = draws.view(np.uint16)[:n].reshape(shape)
+    return out
+
+
 def fast_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> F32:
     """Standard normal noise from 16-bit uniforms through the inverse CDF (about 2x faster than
     ``standard_normal``; quantised to 65536 levels, tails cut at 4.3 sigma: plenty for sensor noise)."""
-    idx = rng.integers(0, 65536, size=shape, dtype=np.uint16)
+    idx = uniform_u16(rng, shape)
     out: F32 = np.take(_normal_lut(), idx)  # take() gathers about 1.5x faster than fancy indexing
     return out
 
@@ -89,6 +119,19 @@ def _full_rays_cached(key: tuple[bytes, bytes, tuple[int, int]]) -> F32:
 def full_rays(cam: PinholeCamera) -> F32:
     """H x W x 3 unit viewing rays of every pixel centre (camera frame), cached per camera."""
     return _full_rays_cached(_cam_key(cam))
+
+
+@functools.lru_cache(maxsize=4)
+def _ray_bounds_cached(key: tuple[bytes, bytes, tuple[int, int]]) -> tuple[float, float, float, float]:
+    rays = _full_rays_cached(key).astype(np.float64)
+    a = rays[..., 0] / rays[..., 2]
+    b = rays[..., 1] / rays[..., 2]
+    return float(a.min()), float(a.max()), float(b.min()), float(b.max())
+
+
+def ray_bounds(cam: PinholeCamera) -> tuple[float, float, float, float]:
+    """Box (x/z min, max, y/z min, max) holding every pixel's viewing ray (``full_rays``), cached."""
+    return _ray_bounds_cached(_cam_key(cam))
 
 
 @functools.lru_cache(maxsize=4)
@@ -203,15 +246,45 @@ def splat(shape: tuple[int, int], px: FloatArray, energy: FloatArray, sigma_px: 
     Spots are grouped into a few sigma levels; each group is splatted bilinearly (which keeps every spot's
     centroid exact) into its bounding box and blurred once with its level's Gaussian.
     """
-    h, w = shape
     out = np.zeros(shape, np.float32)
+    box, where = splat_box(shape, px, energy, sigma_px)
+    if where is not None:
+        out[where] = box
+    return out
+
+
+def splat_box(
+    shape: tuple[int, int], px: FloatArray, energy: FloatArray, sigma_px: FloatArray, margin_px: int = 0
+) -> tuple[F32, tuple[slice, slice] | None]:
+    """``splat`` restricted to the box its spots touch, grown by ``margin_px`` (clipped to the image): the
+    box image and where it sits (None: nothing lit). The image is exactly 0 outside the box, so callers can
+    skip full-frame passes over it."""
+    h, w = shape
     ok = np.isfinite(px).all(axis=1) & (energy > 0) & np.isfinite(sigma_px)
     if not np.any(ok):
-        return out
+        return np.zeros((0, 0), np.float32), None
     px, energy, sigma_px = px[ok], energy[ok], sigma_px[ok]
     # bilinear splat adds about 1/6 px^2 of variance; take it out of the blur
     target = np.sqrt(np.maximum(sigma_px**2 - 1.0 / 6.0, SIGMA_LEVELS_PX[0] ** 2))
     level = np.abs(np.log(target)[:, None] - np.log(SIGMA_LEVELS_PX)[None, :]).argmin(axis=1)
+    boxes = []
+    for li in np.unique(level):
+        s = float(SIGMA_LEVELS_PX[li])
+        pad = int(np.ceil(4 * s)) + 2
+        p = px[level == li]
+        x0 = max(int(np.floor(p[:, 0].min())) - pad, 0)
+        y0 = max(int(np.floor(p[:, 1].min())) - pad, 0)
+        x1 = min(int(np.ceil(p[:, 0].max())) + pad, w - 1)
+        y1 = min(int(np.ceil(p[:, 1].max())) + pad, h - 1)
+        if x1 >= x0 and y1 >= y0:
+            boxes.append((x0, y0, x1, y1))
+    if not boxes:
+        return np.zeros((0, 0), np.float32), None
+    bx0 = max(min(b[0] for b in boxes) - margin_px, 0)
+    by0 = max(min(b[1] for b in boxes) - margin_px, 0)
+    bx1 = min(max(b[2] for b in boxes) + margin_px, w - 1)
+    by1 = min(max(b[3] for b in boxes) + margin_px, h - 1)
+    out = np.zeros((by1 - by0 + 1, bx1 - bx0 + 1), np.float32)
     for li in np.unique(level):
         sel = level == li
         s = float(SIGMA_LEVELS_PX[li])
@@ -248,8 +321,8 @@ def splat(shape: tuple[int, int], px: FloatArray, energy: FloatArray, sigma_px: 
             layer = as_f32(cv2.GaussianBlur(layer, (0, 0), s_low, borderType=cv2.BORDER_CONSTANT))
             layer = as_f32(cv2.resize(layer, (bwl * k, bhl * k), interpolation=cv2.INTER_LINEAR))
             layer = layer[:bh, :bw] * np.float32(1.0 / (k * k))
-        out[y0 : y1 + 1, x0 : x1 + 1] += layer
-    return out
+        out[y0 - by0 : y1 + 1 - by0, x0 - bx0 : x1 + 1 - bx0] += layer
+    return out, (slice(by0, by1 + 1), slice(bx0, bx1 + 1))
 
 
 def roi_of(img: F32, threshold: float, pad: int) -> tuple[slice, slice] | None:
@@ -262,6 +335,21 @@ def roi_of(img: F32, threshold: float, pad: int) -> tuple[slice, slice] | None:
     return (
         slice(max(int(rows[0]) - pad, 0), min(int(rows[-1]) + pad + 1, h)),
         slice(max(int(cols[0]) - pad, 0), min(int(cols[-1]) + pad + 1, w)),
+    )
+
+
+def roi_in_box(
+    box: F32, where: tuple[slice, slice], threshold: float, pad: int, shape: tuple[int, int]
+) -> tuple[slice, slice] | None:
+    """``roi_of`` of the full image that is ``box`` at ``where`` and 0 elsewhere (full-image coordinates)."""
+    sub = roi_of(box, threshold, 0)
+    if sub is None:
+        return None
+    r0, c0 = where[0].start, where[1].start
+    h, w = shape
+    return (
+        slice(max(sub[0].start + r0 - pad, 0), min(sub[0].stop + r0 + pad, h)),
+        slice(max(sub[1].start + c0 - pad, 0), min(sub[1].stop + c0 + pad, w)),
     )
 
 
@@ -281,6 +369,66 @@ def speckle(rng: np.random.Generator, shape: tuple[int, int], grain_px: float, c
 # ----------------------------------------------------------------------------------------------- sensor
 
 
+def dn_with_offset(e: F32, scale: float, offset_map: F32) -> NDArray[np.uint8]:
+    """8-bit DN of ``e * scale + offset_map``, clipped at 0, rounded half to even, saturated at 255.
+
+    One ``addWeighted`` pass with an 8-bit result: the same numbers as ``scaleAdd``, ``max(., 0)`` and
+    ``convertScaleAbs`` (three full-frame passes), which the tests keep as the reference.
+    """
+    return np.asarray(cv2.addWeighted(e, scale, offset_map, 1.0, 0.0, dtype=cv2.CV_8U), dtype=np.uint8)
+
+
+BAND_ROWS = 64
+
+
+def _noise_and_dn_in_bands(
+    e: F32,
+    full_well_e: float,
+    read_var_e2: np.float32,
+    rng: np.random.Generator,
+    scale: float,
+    offset_map: F32,
+    gain: F32 | None = None,
+    bloom_add: tuple[tuple[slice, slice], F32] | None = None,
+) -> NDArray[np.uint8]:
+    """(Gain, blooming spill,) clip, shot + read noise and DN conversion over bands of ``BAND_ROWS`` rows.
+
+    The same element-wise operations in the same order as the whole-frame steps in ``sensor_to_dn`` (and
+    the noise drawn for the whole frame first, as there), so the same numbers; a band's six passes run on
+    data in the cache instead of six trips through memory for the frame (about 1.6x faster).
+    """
+    idx = uniform_u16(rng, e.shape)
+    lut = _normal_lut()
+    h, w = e.shape
+    out = np.empty((h, w), np.uint8)
+    sd_buf = np.empty((min(BAND_ROWS, h), w), np.float32)
+    noise_buf = np.empty_like(sd_buf)
+    for r0 in range(0, h, BAND_ROWS):
+        rows = slice(r0, min(r0 + BAND_ROWS, h))
+        band = e[rows]
+        n = band.shape[0]
+        if gain is not None:
+            band *= gain[rows]
+        if bloom_add is not None:
+            (b_rows, b_cols), spill = bloom_add
+            lo, hi = max(rows.start, b_rows.start), min(rows.stop, b_rows.stop)
+            if lo < hi:
+                band[lo - rows.start : hi - rows.start, b_cols] += spill[
+                    lo - b_rows.start : hi - b_rows.start
+                ]
+        cv2.min(band, 1.6 * full_well_e, dst=band)
+        sd = sd_buf[:n]
+        cv2.max(band, 0.0, dst=sd)
+        sd += read_var_e2
+        np.sqrt(sd, out=sd)
+        noise = noise_buf[:n]
+        np.take(lut, idx[rows], out=noise)
+        sd *= noise
+        band += sd
+        out[rows] = dn_with_offset(band, scale, offset_map[rows])
+    return out
+
+
 def sensor_to_dn(
     electrons: F32,
     spec: CameraSpec,
@@ -297,6 +445,34 @@ def sensor_to_dn(
     """
     e = electrons if electrons.flags.c_contiguous else np.ascontiguousarray(electrons)
     fw = np.float32(spec.full_well_e)
+    scale = (255.0 - spec.black_level_dn) / spec.full_well_e
+    if (
+        effects.fixed_pattern
+        and effects.shot_noise
+        and effects.read_noise
+        and effects.quantise
+        and bright_roi is not None
+    ):
+        # The default sensor, with the saturation bounded by bright_roi: everything in bands of rows that
+        # stay in the cache (the same numbers as the whole-frame steps below).
+        prnu, offset = fixed_pattern(spec)
+        gain = gain_map if gain_map is not None else prnu
+        bloom_add = None
+        if effects.blooming and bright_roi[0].stop - bright_roi[0].start > 0:
+            gained = e[bright_roi] * gain[bright_roi]
+            hot = roi_of(gained, float(fw), 24)
+            if hot is not None:
+                r0, c0 = bright_roi[0].start, bright_roi[1].start
+                where = (
+                    slice(hot[0].start + r0, hot[0].stop + r0),
+                    slice(hot[1].start + c0, hot[1].stop + c0),
+                )
+                excess = np.maximum(gained[hot] - fw, 0.0)
+                spill = cv2.GaussianBlur(np.ascontiguousarray(excess), (0, 0), sigmaX=1.2, sigmaY=4.0)
+                bloom_add = (where, as_f32(np.float32(effects.bloom_fraction) * spill))
+        return _noise_and_dn_in_bands(
+            e, float(fw), np.float32(spec.read_noise_e**2), rng, scale, offset, gain, bloom_add
+        )
     offset_map = None
     if effects.fixed_pattern:
         prnu_map, offset_map = fixed_pattern(spec)
@@ -317,6 +493,9 @@ def sensor_to_dn(
             excess = np.maximum(e[roi] - fw, 0.0)
             spill = cv2.GaussianBlur(np.ascontiguousarray(excess), (0, 0), sigmaX=1.2, sigmaY=4.0)
             e[roi] += np.float32(effects.bloom_fraction) * spill
+    if effects.shot_noise and effects.read_noise and offset_map is not None and effects.quantise:
+        # the default sensor: the rest in bands of rows that stay in the cache
+        return _noise_and_dn_in_bands(e, float(fw), np.float32(spec.read_noise_e**2), rng, scale, offset_map)
     # cv2.min / cv2.max with a scalar are several times faster than np.minimum / np.maximum here
     cv2.min(e, 1.6 * float(fw), dst=e)
     if effects.shot_noise or effects.read_noise:
@@ -326,7 +505,8 @@ def sensor_to_dn(
         np.sqrt(sd, out=sd)
         sd *= fast_normal(rng, e.shape)
         e += sd
-    scale = (255.0 - spec.black_level_dn) / spec.full_well_e
+    if offset_map is not None and effects.quantise:
+        return dn_with_offset(e, scale, offset_map)
     if offset_map is not None:
         cv2.scaleAdd(e, scale, offset_map, dst=e)  # e * scale + offset (includes the black level)
     else:

@@ -28,19 +28,20 @@ from simulators.optics.imaging import (
     full_rays,
     grid_rays,
     pixel_gain,
-    roi_of,
+    ray_bounds,
+    roi_in_box,
     sample_texture,
     sensor_to_dn,
     speckle,
-    splat,
+    splat_box,
     substrate_texture,
 )
 from simulators.optics.rig import Rig, default_rig
 from simulators.optics.scene import cast, occluded
 from simulators.optics.stripe import SectionTruth, Stripe, sample_stripe, section_truth
-from simulators.world import CalibrationBoard, Part, World, board_texture
+from simulators.world import CalibrationBoard, Part, SegmentPlan, World, board_texture
 from station.calibration.files import StereoCalibration
-from station.geometry import FloatArray, compose, invert, transform_points
+from station.geometry import FloatArray, PinholeCamera, compose, invert, transform_points
 from station.measure.bead import bead_height_mm, bead_width_mm, cross_section_area_mm2
 
 AMBIENT_GRID_PX = 12
@@ -284,8 +285,9 @@ def _stripe_electrons(
     effects: Effects,
     exposure: float,
     rng: np.random.Generator,
-) -> tuple[F32, tuple[slice, slice] | None]:
-    """The stripe's light in one camera (electrons) and the box it lies in."""
+) -> tuple[F32, tuple[slice, slice] | None, tuple[slice, slice] | None]:
+    """The stripe's light in one camera (electrons) as a box image, where the box sits in the image (the
+    rest is 0; None: no light), and the ROI of its bright part (None: none)."""
     cam = rig.left if side == "left" else rig.right
     spec = rig.camera_spec(side)
     w, h = cam.image_size_px
@@ -376,13 +378,21 @@ def _stripe_electrons(
         spots_e.append(e_sec[svis])
         spots_sigma.append(ssig[svis])
     if not spots_px:
-        return np.zeros((h, w), np.float32), None
-    img = splat((h, w), np.vstack(spots_px), np.concatenate(spots_e), np.concatenate(spots_sigma))
-    roi = roi_of(img, 1e-3 * spec.full_well_e, 6)
+        return np.zeros((0, 0), np.float32), None, None
+    # Only the box the spots touch (plus the ROI's 6 px padding) is built: the image is 0 elsewhere.
+    pad = 6
+    img, where = splat_box(
+        (h, w), np.vstack(spots_px), np.concatenate(spots_e), np.concatenate(spots_sigma), margin_px=pad
+    )
+    if where is None:
+        return img, None, None
+    roi = roi_in_box(img, where, 1e-3 * spec.full_well_e, pad, (h, w))
     if roi is not None and effects.speckle and effects.speckle_contrast > 0:
         shape = (roi[0].stop - roi[0].start, roi[1].stop - roi[1].start)
-        img[roi] *= speckle(rng, shape, effects.speckle_grain_px, effects.speckle_contrast)
-    return img, roi
+        r0, c0 = where[0].start, where[1].start
+        local = (slice(roi[0].start - r0, roi[0].stop - r0), slice(roi[1].start - c0, roi[1].stop - c0))
+        img[local] *= speckle(rng, shape, effects.speckle_grain_px, effects.speckle_contrast)
+    return img, where, roi
 
 
 # ---------------------------------------------------------------------------------------------- ambient
@@ -433,15 +443,17 @@ def _substrate_grid(
     return best_t, best_obj
 
 
-def _forward_normals(part: Part, x: FloatArray, y: FloatArray, thickness: FloatArray) -> FloatArray:
+def _forward_normals(
+    part: Part, x: FloatArray, y: FloatArray, thickness: FloatArray, plan: SegmentPlan | None = None
+) -> FloatArray:
     """Unit surface normals (part frame) by forward differences where the glue thickness is already known
     (two surface evaluations instead of four; the 1 um step makes the difference to central ones negligible
     for shading)."""
     step = 1e-3
     sub = part.substrate.height_mm
     z0 = sub(x, y) + thickness
-    zx = sub(x + step, y) + part.glue_thickness_and_edge(x + step, y, AMBIENT_PROFILE_STEP_MM)[0]
-    zy = sub(x, y + step) + part.glue_thickness_and_edge(x, y + step, AMBIENT_PROFILE_STEP_MM)[0]
+    zx = sub(x + step, y) + part.glue_thickness_and_edge(x + step, y, AMBIENT_PROFILE_STEP_MM, plan)[0]
+    zy = sub(x, y + step) + part.glue_thickness_and_edge(x, y + step, AMBIENT_PROFILE_STEP_MM, plan)[0]
     n = np.stack([-(zx - z0) / step, -(zy - z0) / step, np.ones_like(z0)], axis=-1)
     out: FloatArray = n / np.linalg.norm(n, axis=-1, keepdims=True)
     return out
@@ -475,17 +487,24 @@ def _glue_layer(
     back = 1.0 / np.maximum(np.abs(rz), 0.05)
     x0 = qx.reshape(-1)[near].astype(np.float64)
     y0 = qy.reshape(-1)[near].astype(np.float64)
-    b, edge = part.glue_thickness_and_edge(x0, y0, AMBIENT_PROFILE_STEP_MM)
+    # Every later evaluation lies within the parallax shift (at most the glue's height along the ray) plus
+    # the normals' 1 um step of (x0, y0): one segment plan serves them all (same numbers, fewer calls).
+    plan = None
+    if part.bead is not None and len(part.seam.segments) > 1:
+        reach_mm = part.max_bead_height_mm() * back * np.sqrt(rx * rx + ry * ry) + 2e-3
+        plan = part.seam.segment_plan(x0, y0, reach_mm)
+    b, edge = part.glue_thickness_and_edge(x0, y0, AMBIENT_PROFILE_STEP_MM, plan)
     xs, ys = x0.copy(), y0.copy()
     # Where the bare-substrate hit carries no glue the parallax shift is zero and the fixed point is reached
     # at once; only glue pixels iterate.
     act = np.flatnonzero(b > 0.0)
     if len(act):
         xa, ya, ba = x0[act], y0[act], b[act]
+        plan_act = None if plan is None else plan.take(act)
         for i in range(2):
             xa = x0[act] - ba * back[act] * rx[act]
             ya = y0[act] - ba * back[act] * ry[act]
-            tb, te = part.glue_thickness_and_edge(xa, ya, AMBIENT_PROFILE_STEP_MM)
+            tb, te = part.glue_thickness_and_edge(xa, ya, AMBIENT_PROFILE_STEP_MM, plan_act)
             ba = tb
             if i == 1:
                 edge[act] = te
@@ -494,11 +513,61 @@ def _glue_layer(
     on = c > 0.0
     idx = near[on]
     if len(idx):
-        n = _forward_normals(part, xs[on], ys[on], b[on])
+        n = _forward_normals(
+            part, xs[on], ys[on], b[on], None if plan is None else plan.take(np.flatnonzero(on))
+        )
         shade = 0.45 + 0.55 * np.clip(n @ light_dir_part, 0.0, 1.0)
         cover[idx] = c[on]
         value[idx] = glue_albedo * shade
     return cover.reshape(shape), value.reshape(shape)
+
+
+_KEEPS_ONES: dict[int, tuple[F32, bool]] = {}
+
+
+def _remap_keeps_ones(mx: F32, my: F32, shape: tuple[int, int]) -> bool:
+    """Whether remapping a grid of ones with these (cached) maps gives exactly 1 everywhere (bilinear
+    weights summing to 1 exactly, no sample outside the grid). Remembered per map."""
+    hit = _KEEPS_ONES.get(id(mx))
+    if hit is not None and hit[0] is mx:
+        return hit[1]
+    ones = np.ones(shape, np.float32)
+    keeps = bool(np.all(cv2.remap(ones, mx, my, cv2.INTER_LINEAR) == 1.0))
+    if len(_KEEPS_ONES) >= 8:
+        _KEEPS_ONES.pop(next(iter(_KEEPS_ONES), 0), None)
+    _KEEPS_ONES[id(mx)] = (mx, keeps)
+    return keeps
+
+
+_PADDED: dict[int, tuple[F32, F32]] = {}
+
+
+def _wrap_padded(tex: F32) -> F32:
+    """``tex`` with two wrapped rows and columns appended (kept for the last few textures seen)."""
+    hit = _PADDED.get(id(tex))
+    if hit is not None and hit[0] is tex:
+        return hit[1]
+    padded = as_f32(np.pad(tex, ((0, 2), (0, 2)), mode="wrap"))
+    if len(_PADDED) >= 4:
+        _PADDED.pop(next(iter(_PADDED), 0), None)  # tolerant of another thread doing the same
+    _PADDED[id(tex)] = (tex, padded)
+    return padded
+
+
+def _remap_wrapped(tex: F32, mu: F32, mv: F32) -> F32:
+    """``cv2.remap(tex, mu, mv, INTER_LINEAR, BORDER_WRAP)`` for maps already wrapped into [0, n].
+
+    remap takes its slow border path for every pixel whose 2 x 2 neighbourhood leaves the image; with two
+    wrapped texels appended, the neighbourhoods of maps in [0, n] stay inside and read the same texels, so
+    the result is identical at about 2/3 of the cost. Maps outside that range (rounding) take BORDER_WRAP.
+    """
+    n_v, n_u = tex.shape
+    lo_u, hi_u, _, _ = cv2.minMaxLoc(mu)
+    lo_v, hi_v, _, _ = cv2.minMaxLoc(mv)
+    if lo_u >= 0.0 and lo_v >= 0.0 and hi_u <= n_u and hi_v <= n_v:
+        padded = _wrap_padded(tex)
+        return as_f32(cv2.remap(padded, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+    return as_f32(cv2.remap(tex, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
 
 
 def _remap_grids(grids: tuple[FloatArray, ...], shape: tuple[int, int], mx: F32, my: F32) -> list[F32]:
@@ -520,6 +589,48 @@ def _remap_grids(grids: tuple[FloatArray, ...], shape: tuple[int, int], mx: F32,
         res = as_f32(cv2.remap(stack, mx, my, cv2.INTER_LINEAR))
         out.extend(res[..., c] for c in range(len(chunk)))
     return out
+
+
+TEXTURE_BAND_ROWS = 64
+
+
+def _textured_in_bands(
+    grids: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+    shape: tuple[int, int],
+    mx: F32,
+    my: F32,
+    tex: F32,
+) -> tuple[F32, F32]:
+    """Half-resolution shading x texture and the light field from the grids (value, u, v, field).
+
+    The same remaps and element-wise steps as the general path of ``_ambient_electrons`` (with the part's
+    coverage exactly 1), pixel for pixel, but over bands of ``TEXTURE_BAND_ROWS`` rows: a band's remap
+    result, wrapped texel maps and texture stay in the cache instead of crossing memory several times.
+    """
+    stack = np.zeros((*shape, 4), np.float32)
+    for c, g in enumerate(grids):
+        stack[..., c] = g.reshape(shape)
+    n_tex = tex.shape[0]
+    hh, hw = mx.shape
+    amb = np.empty((hh, hw), np.float32)
+    field_half = np.empty((hh, hw), np.float32)
+    for r0 in range(0, hh, TEXTURE_BAND_ROWS):
+        rows = slice(r0, min(r0 + TEXTURE_BAND_ROWS, hh))
+        res = as_f32(cv2.remap(stack, mx[rows], my[rows], cv2.INTER_LINEAR))
+        band = amb[rows]
+        band[...] = res[..., 0]
+        maps = []
+        for f in (res[..., 1], res[..., 2]):
+            tiles = f * np.float32(1.0 / n_tex)
+            np.floor(tiles, out=tiles)
+            tiles *= np.float32(n_tex)
+            maps.append(as_f32(f - tiles))
+        tex_band = _remap_wrapped(tex, maps[0], maps[1])
+        tex_band -= np.float32(1.0)
+        tex_band += np.float32(1.0)
+        band *= tex_band
+        field_half[rows] = res[..., 3]
+    return amb, field_half
 
 
 def _blend_glue(amb: F32, cover_q: F32, glue_val: F32) -> None:
@@ -622,20 +733,26 @@ def _ambient_electrons(
         # pixel: remap's BORDER_WRAP is slow when many pixels fall outside the texture
         u = q[:, 0] / TEXTURE_MM_PER_TEXEL
         v = q[:, 1] / TEXTURE_MM_PER_TEXEL
-        amb, on_part, fu, fv = up_many(value, (part_obj == pi).astype(np.float64), u, v)
-        amb = amb.copy()  # the image being built: contiguous
-        maps = []
-        for f in (fu, fv):
-            tiles = f * np.float32(1.0 / n_tex)
-            np.floor(tiles, out=tiles)
-            tiles *= np.float32(n_tex)
-            maps.append(as_f32(f - tiles))
-        tex_half = as_f32(cv2.remap(tex, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
-        tex_half -= np.float32(1.0)
-        tex_half *= on_part
-        tex_half += np.float32(1.0)
-        amb *= tex_half
-        (field_half,) = up_many(field)
+        if bool(np.all(part_obj == pi)) and _remap_keeps_ones(mx, my, (gh, gw)):
+            # The part fills the view: its coverage map would be exactly 1 everywhere (checked for these
+            # maps), so the field takes its channel instead of a remap of its own, and the whole textured
+            # layer is built in bands of rows that stay in the cache. The same numbers as below.
+            amb, field_half = _textured_in_bands((value, u, v, field), (gh, gw), mx, my, tex)
+        else:
+            amb, on_part, fu, fv = up_many(value, (part_obj == pi).astype(np.float64), u, v)
+            amb = amb.copy()  # the image being built: contiguous
+            maps = []
+            for f in (fu, fv):
+                tiles = f * np.float32(1.0 / n_tex)
+                np.floor(tiles, out=tiles)
+                tiles *= np.float32(n_tex)
+                maps.append(as_f32(f - tiles))
+            tex_half = _remap_wrapped(tex, maps[0], maps[1])
+            tex_half -= np.float32(1.0)
+            tex_half *= on_part
+            tex_half += np.float32(1.0)
+            amb *= tex_half
+            (field_half,) = up_many(field)
     else:
         amb, field_half = (a.copy() for a in up_many(value, field))
     if main is not None and (main.bead is not None or main.blobs):
@@ -694,12 +811,41 @@ def _draw_boards(
     w, h = cam.image_size_px
     cam2this = np.eye(4) if side == "left" else rig.cam2cam_r
     this2base = compose(cam2base, invert(cam2this))
-    rays = full_rays(cam)
-    mx, my = _grid_maps(w, h, AMBIENT_GRID_PX)
-    t_parts = cv2.remap(grid_t.astype(np.float32), mx, my, cv2.INTER_LINEAR)
+    rays: F32 | None = None
+    t_parts = None
     out = amb.copy()
     for board in world.boards:
         this2board = compose(invert(board.board2base), this2base)
+        tex, margin = _board_tex(board)
+        mm_per_texel = board.square_mm / max(round(board.square_mm / BOARD_MM_PER_TEXEL), 4)
+        # Prefilter to the pixel footprint (about 2 texels) so the sampled edges do not alias.
+        tex_f = _prefiltered(board)
+        normal_base = -board.board2base[:3, 2]  # the printed face looks along -z of the board frame
+        shade = 0.45 + 0.55 * max(float(normal_base @ light_dir), 0.0)
+        spec = rig.camera_spec(side)
+        if _board_out_of_view(cam, this2board, margin, mm_per_texel, tex_f.shape):
+            # No pixel's ray meets the texture: every sample is the border value (albedo_black), nothing
+            # is covered, and the board adds its (blurred) uniform light. The same numbers as the general
+            # path below, without its per-pixel ray casting and texture lookup.
+            field = cv2.resize(
+                _uneven(rng, (8, 10), 0.3 * effects.ambient_unevenness).astype(np.float32),
+                (w, h),
+                interpolation=cv2.INTER_LINEAR,
+            )
+            albedo_shade = np.float32(np.float32(board.albedo_black) * np.float32(shade))
+            lit = field * albedo_shade
+            lit *= np.float32(level_e)
+            sigma = spec.psf_sigma_px
+            if effects.defocus:
+                depth = spec.focus_distance_mm
+                sigma = math.hypot(sigma, float(_defocus_sigma_px(rig, side, np.array([depth]))[0]))
+            lit = as_f32(cv2.GaussianBlur(lit, (0, 0), sigma))
+            out = as_f32(lit + out)  # (1 - cover) == 1 exactly
+            continue
+        if rays is None or t_parts is None:
+            rays = full_rays(cam)
+            mx, my = _grid_maps(w, h, AMBIENT_GRID_PX)
+            t_parts = cv2.remap(grid_t.astype(np.float32), mx, my, cv2.INTER_LINEAR)
         r = this2board[:3, :3].astype(np.float32)
         o = this2board[:3, 3].astype(np.float32)
         dz = rays @ r[2]
@@ -707,24 +853,17 @@ def _draw_boards(
             t = -o[2] / dz
         bx = o[0] + t * (rays @ r[0])
         by = o[1] + t * (rays @ r[1])
-        tex, margin = _board_tex(board)
-        mm_per_texel = board.square_mm / max(round(board.square_mm / BOARD_MM_PER_TEXEL), 4)
-        # Prefilter to the pixel footprint (about 2 texels) so the sampled edges do not alias.
-        tex_f = _prefiltered(board)
         mu = ((bx + margin) / mm_per_texel - 0.5).astype(np.float32)
         mv = ((by + margin) / mm_per_texel - 0.5).astype(np.float32)
         refl = cv2.remap(tex_f, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
         on = (t > 0) & (refl >= 0) & (t < t_parts)
         albedo = board.albedo_black + (board.albedo_white - board.albedo_black) * np.clip(refl, 0, 1)
-        normal_base = -board.board2base[:3, 2]  # the printed face looks along -z of the board frame
-        shade = 0.45 + 0.55 * max(float(normal_base @ light_dir), 0.0)
         field = cv2.resize(
             _uneven(rng, (8, 10), 0.3 * effects.ambient_unevenness).astype(np.float32),
             (w, h),
             interpolation=cv2.INTER_LINEAR,
         )
         lit = albedo * shade * field * np.float32(level_e)
-        spec = rig.camera_spec(side)
         sigma = spec.psf_sigma_px
         if effects.defocus:
             depth = float(np.median(t[on] * rays[..., 2][on])) if np.any(on) else spec.focus_distance_mm
@@ -734,6 +873,31 @@ def _draw_boards(
         out = as_f32(lit + (1.0 - cover) * out)
         del tex
     return out
+
+
+def _board_out_of_view(
+    cam: PinholeCamera,
+    this2board: FloatArray,
+    margin_mm: float,
+    mm_per_texel: float,
+    tex_shape: tuple[int, ...],
+) -> bool:
+    """True when provably no pixel's viewing line meets the board's texture (grown by two texels, so every
+    bilinear lookup reads only the border): the texture rectangle lies wholly in front of the camera and
+    its projection (a convex quadrilateral) misses the box of every pixel's normalised coordinates."""
+    nv, nu = tex_shape[:2]
+    lo_x, hi_x = -margin_mm - 2.0 * mm_per_texel, -margin_mm + (nu + 2.0) * mm_per_texel
+    lo_y, hi_y = -margin_mm - 2.0 * mm_per_texel, -margin_mm + (nv + 2.0) * mm_per_texel
+    corners = np.array([[lo_x, lo_y, 0.0], [hi_x, lo_y, 0.0], [hi_x, hi_y, 0.0], [lo_x, hi_y, 0.0]])
+    c = transform_points(invert(this2board), corners)
+    if np.any(c[:, 2] <= 1.0):
+        return False
+    a, b = c[:, 0] / c[:, 2], c[:, 1] / c[:, 2]
+    a_min, a_max, b_min, b_max = ray_bounds(cam)
+    tol = 1e-3  # normalised units (about 3 px): far above the float32 rounding of the rays
+    return bool(
+        a.max() < a_min - tol or a.min() > a_max + tol or b.max() < b_min - tol or b.min() > b_max + tol
+    )
 
 
 @functools.lru_cache(maxsize=8)
@@ -913,10 +1077,11 @@ def render_pair_at(
         else:
             e = np.zeros((h, w), np.float32)
         if light is not None:
-            stripe_e, stripe_roi = _stripe_electrons(world, cam2base, rig, side, light, eff, exposure, gen)
-            lit = roi_of(stripe_e, 0.0, 0)  # the stripe image is exactly 0 outside its spots' boxes
-            if lit is not None:
-                e[lit] += stripe_e[lit]
+            stripe_box, where, stripe_roi = _stripe_electrons(
+                world, cam2base, rig, side, light, eff, exposure, gen
+            )
+            if where is not None:
+                e[where] += stripe_box  # the stripe image is exactly 0 outside its box
             if bright is not None:
                 bright = stripe_roi if stripe_roi is not None else bright
         # vignetting x PRNU in one cached map

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.world import CalibrationBoard, Part, World
+from simulators.world import CalibrationBoard, Part, SegmentPlan, World
 from station.geometry import FloatArray, compose, invert
 
 MARCH_STEPS = 28
@@ -36,10 +36,25 @@ def _to_frame(a2b: FloatArray, o: FloatArray, d: FloatArray) -> tuple[FloatArray
     return o @ r.T + a2b[:3, 3], d @ r.T
 
 
-def _surface_gap(part: Part, pts: FloatArray) -> FloatArray:
-    z, _ = part.surface_z(pts[..., 0], pts[..., 1])
+def _surface_gap(part: Part, pts: FloatArray, plan: SegmentPlan | None = None) -> FloatArray:
+    z, _ = part.surface_z(pts[..., 0], pts[..., 1], plan)
     out: FloatArray = pts[..., 2] - z
     return out
+
+
+def _plan(
+    part: Part, o: FloatArray, d: FloatArray, t_lo: FloatArray, t_hi: FloatArray, speed_xy: FloatArray
+) -> SegmentPlan | None:
+    """The seam segment closest to every point of each ray's bracket [t_lo, t_hi], where provable (exact
+    results, fewer numpy calls per height-field evaluation); None for beadless or one-segment seams."""
+    if part.bead is None or len(part.seam.segments) < 2:
+        return None
+    mid = o + (0.5 * (t_lo + t_hi))[:, None] * d
+    return part.seam.segment_plan(mid[:, 0], mid[:, 1], 0.5 * (t_hi - t_lo) * speed_xy)
+
+
+def _take(plan: SegmentPlan | None, rows: NDArray[np.intp]) -> SegmentPlan | None:
+    return None if plan is None else plan.take(rows)
 
 
 def hit_part(
@@ -78,6 +93,7 @@ def hit_part(
         return out
     idx, oo, dd, ts, t_top = idx[near], oo[near], dd[near], ts[near], t_top[near]
     margin, speed_xy = margin[near], speed_xy[near]
+    plan = _plan(part, oo, dd, t_top, ts, speed_xy)
     frac = np.linspace(0.0, 1.0, steps)
     tt = t_top[:, None] + (ts - t_top)[:, None] * frac[None, :]
     pts = oo[:, None, :] + tt[..., None] * dd[:, None, :]
@@ -87,8 +103,10 @@ def hit_part(
     z_rel = pts[..., 2] - part.substrate.height_mm(pts[..., 0], pts[..., 1])
     low = (z_rel <= hmax) & (margin[:, None] - (ts[:, None] - tt) * speed_xy[:, None] < 0.05)
     below = np.zeros(z_rel.shape, dtype=bool)
+    g_march = np.full(z_rel.shape, np.nan)  # the gaps evaluated (the regula falsi may reuse them)
     if np.any(low):
-        below[low] = _surface_gap(part, pts[low]) <= 0.0
+        g_march[low] = _surface_gap(part, pts[low], _take(plan, np.nonzero(low)[0]))
+        below[low] = g_march[low] <= 0.0
     below[:, -1] = True  # the substrate hit bounds the search
     k = np.argmax(below, axis=1)
     rows = np.arange(len(idx))
@@ -98,24 +116,52 @@ def hit_part(
     if np.any(active):
         lo_a, hi_a = lo[active], hi[active]
         oa, da = oo[active], dd[active]
+        # the brackets are now one march step long: most rays have one provably closest seam segment
+        plan_a = _plan(part, oa, da, lo_a, hi_a, speed_xy[active])
         # Shrink the brackets by (m + 1) per pass, keeping the first crossing: bisection (m = 1) for many
         # rays; few rays are dominated by per-call overhead, so they take m = 3 (two bisections per pass).
         m = SMALL_BATCH_SECTIONS if len(lo_a) < SMALL_BATCH_RAYS else 1
         frac_m = np.arange(1, m + 1) / (m + 1)
         rows_a = np.arange(len(lo_a))
-        for _ in range(math.ceil(iters / math.log2(m + 1))):
+        passes = math.ceil(iters / math.log2(m + 1))
+        # The gap at each bracket end, as evaluated when the end was set (nan: not evaluated yet): the
+        # regula falsi below starts from them instead of evaluating both ends again (same points, same
+        # numbers).
+        g_lo = g_march[rows, np.maximum(k - 1, 0)][active]
+        g_hi = g_march[rows, k][active]
+        if m == 1:
+            # plain bisection, written without the (length-1) grid axis: the same numbers, fewer calls
+            half = frac_m[0]
+            for _ in range(passes):
+                mid = lo_a + (hi_a - lo_a) * half
+                g_mid = _surface_gap(part, oa + mid[:, None] * da, plan_a)
+                inside = g_mid <= 0.0
+                hi_a = np.where(inside, mid, hi_a)
+                g_hi = np.where(inside, g_mid, g_hi)
+                lo_a = np.where(inside, lo_a, mid)
+                g_lo = np.where(inside, g_lo, g_mid)
+            passes = 0
+        for _ in range(passes):
             grid = lo_a[:, None] + (hi_a - lo_a)[:, None] * frac_m[None, :]
-            g = _surface_gap(part, oa[:, None, :] + grid[..., None] * da[:, None, :])
+            g = _surface_gap(part, oa[:, None, :] + grid[..., None] * da[:, None, :], plan_a)
             inside = g <= 0.0
             hit = inside.any(axis=1)
             first = np.argmax(inside, axis=1)
-            new_lo = np.where(first > 0, grid[rows_a, np.maximum(first - 1, 0)], lo_a)
+            before = np.maximum(first - 1, 0)
+            new_lo = np.where(first > 0, grid[rows_a, before], lo_a)
+            new_g_lo = np.where(first > 0, g[rows_a, before], g_lo)
             hi_a = np.where(hit, grid[rows_a, first], hi_a)
+            g_hi = np.where(hit, g[rows_a, first], g_hi)
             lo_a = np.where(hit, new_lo, grid[:, -1])
+            g_lo = np.where(hit, new_g_lo, g[:, -1])
         if precise:
             # Illinois regula falsi on the (now tiny, nearly linear) bracket: ~1e-12 mm in a few steps.
-            g_lo = _surface_gap(part, oa + lo_a[:, None] * da)
-            g_hi = _surface_gap(part, oa + hi_a[:, None] * da)
+            for g_end, t_end in ((g_lo, lo_a), (g_hi, hi_a)):
+                todo = np.flatnonzero(np.isnan(g_end))
+                if len(todo):
+                    g_end[todo] = _surface_gap(
+                        part, oa[todo] + t_end[todo, None] * da[todo], _take(plan_a, todo)
+                    )
             side = np.zeros(len(lo_a), dtype=np.int8)
             for _ in range(FALSI_ITERS):
                 denom = g_lo - g_hi
@@ -125,7 +171,7 @@ def hit_part(
                     0.5 * (lo_a + hi_a),
                 )
                 x = np.clip(x, lo_a, hi_a)
-                g = _surface_gap(part, oa + x[:, None] * da)
+                g = _surface_gap(part, oa + x[:, None] * da, plan_a)
                 inside = g <= 0.0
                 hi_a = np.where(inside, x, hi_a)
                 g_hi = np.where(inside, g, np.where(side == 1, 0.5 * g_hi, g_hi))
