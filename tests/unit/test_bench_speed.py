@@ -1,4 +1,4 @@
-"""The speed benches: each measures what it says on real parts (tiny counts here; figures come from the CLI)."""
+"""Speed benches: each times real work on real parts (tiny counts here; the figures come from the CLI)."""
 
 from __future__ import annotations
 
