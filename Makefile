@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: venv test lint unit demo lock clean
+.PHONY: venv test lint unit demo lock clean warm
 
 venv: $(STAMP)
 
@@ -29,11 +29,16 @@ lint: $(STAMP)
 
 # A complete simulated inspection with the shipped models: starts the simulated cell, runs the demo recipe,
 # prints the section table and verdict, writes demo-output/report/, stops the cell.
-demo: $(STAMP)
+demo: $(STAMP) warm
 	$(PY) -m simulators.demo
 
-test: lint
+test: lint warm
 	$(VENV)/bin/pytest -q -n 2 --dist loadgroup $(PYTEST_ARGS)
+
+# Compile the renderer's numba kernels once into their on-disk cache, so that test workers and the
+# simulated cell load them instead of compiling them in parallel (about 8 s of CPU when cold, 1 s warm).
+warm: $(STAMP)
+	$(PY) -c "import simulators.optics"
 
 # Refresh the pinned set from the current venv (after changing dependencies in pyproject.toml).
 lock: $(STAMP)

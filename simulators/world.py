@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -660,6 +661,8 @@ class Part:
 
     def bead_thickness(self, x: FloatArray, y: FloatArray, plan: SegmentPlan | None = None) -> FloatArray:
         """Glue thickness (mm, along part z): the bead and any stray blobs (``plan``: ``Seam.closest``)."""
+        if _use_kernel():
+            return _kernel_eval(self, x, y, _MODE_SURFACE)[1]
         out = np.zeros(np.shape(x))
         if self.bead is not None:
             s, d = self.seam.closest(x, y, plan)
@@ -681,6 +684,10 @@ class Part:
     ) -> tuple[FloatArray, FloatArray]:
         """``bead_thickness`` and ``glue_edge_mm`` at the same points, sharing one closest-point search
         (``profile_step_mm``: see ``Bead.profile_interpolated``; ``plan``: see ``Seam.closest``)."""
+        if _use_kernel():
+            if profile_step_mm is None:
+                return _kernel_eval(self, x, y, _MODE_GLUE)
+            return _kernel_eval(self, x, y, _MODE_GLUE_INTERP, profile_step_mm)
         thick = np.zeros(np.shape(x))
         edge = np.full(np.shape(x), -np.inf)
         if self.bead is not None:
@@ -693,6 +700,8 @@ class Part:
 
     def glue_edge_mm(self, x: FloatArray, y: FloatArray) -> FloatArray:
         """Signed in-plane distance (mm) to the edge of the glue: > 0 inside the bead or a blob."""
+        if _use_kernel():
+            return _kernel_eval(self, x, y, _MODE_GLUE)[1]
         out = np.full(np.shape(x), -np.inf)
         if self.bead is not None:
             s, d = self.seam.closest(x, y)
@@ -703,6 +712,8 @@ class Part:
 
     def material_margin_mm(self, x: FloatArray, y: FloatArray) -> FloatArray:
         """Lower bound of the in-plane distance (mm) from (x, y) to any glue (<= 0 where glue may be)."""
+        if _use_kernel():
+            return _kernel_eval(self, x, y, _MODE_MARGIN)[0]
         out = np.full(np.shape(x), np.inf)
         if self.bead is not None:
             _, d = self.seam.closest(x, y)
@@ -716,6 +727,8 @@ class Part:
         self, x: FloatArray, y: FloatArray, plan: SegmentPlan | None = None
     ) -> tuple[FloatArray, FloatArray]:
         """(surface z, bead thickness) at part (x, y): substrate plus bead (``plan``: ``Seam.closest``)."""
+        if _use_kernel():
+            return _kernel_eval(self, x, y, _MODE_SURFACE)
         b = self.bead_thickness(x, y, plan)
         return self.substrate.height_mm(x, y) + b, b
 
@@ -738,7 +751,7 @@ class Part:
         if np.any(near):
             xn, yn = x[near], y[near]
             plan = None
-            if self.bead is not None and len(self.seam.segments) > 1:
+            if self.bead is not None and len(self.seam.segments) > 1 and not _use_kernel():
                 plan = self.seam.segment_plan(xn, yn, np.full(xn.size, 1.5 * step_mm))
             zx1, _ = self.surface_z(xn + step_mm, yn, plan)
             zx0, _ = self.surface_z(xn - step_mm, yn, plan)
@@ -772,6 +785,130 @@ class Part:
         n = np.array([-gx, -gy, 1.0])
         out: FloatArray = n / np.linalg.norm(n)
         return out
+
+
+# ------------------------------------------------------------------------------ compiled height field
+
+# The height field of a part is evaluated by a compiled kernel (``simulators.optics.kernels``, numba) when
+# numba is installed: the same formulas point by point, without numpy's per-call overhead on the small
+# arrays of the ray marches. The numpy code above stays the reference (and the fallback without numba);
+# ``SIM_HEIGHT_FIELD=numpy`` in the environment, or ``set_height_field_backend("numpy")``, selects it.
+_MODE_SURFACE, _MODE_GLUE, _MODE_GLUE_INTERP, _MODE_MARGIN = 0, 1, 2, 3
+_BACKEND: list[str] = []  # [] undecided, else ["numba"] or ["numpy"]
+_PACKED: dict[int, tuple[Part, tuple[FloatArray, ...]]] = {}
+_PACKED_MAX = 64
+_KERNEL: list[Callable[..., FloatArray]] = []  # the compiled entry point, imported on first use
+
+
+def set_height_field_backend(name: Literal["numba", "numpy"]) -> str:
+    """Select how parts evaluate their height field; returns the previous backend. ``numba`` needs numba."""
+    previous = height_field_backend()
+    if name == "numba":
+        import simulators.optics.kernels  # noqa: F401  (fails here, not mid-render, without numba)
+    elif name != "numpy":
+        raise ValueError(f"height-field backend must be 'numba' or 'numpy', got {name!r}")
+    _BACKEND[:] = [name]
+    return previous
+
+
+def height_field_backend() -> str:
+    """The backend in use: ``numba`` when installed (and SIM_HEIGHT_FIELD is not ``numpy``), else numpy."""
+    if not _BACKEND:
+        import importlib.util
+        import os
+
+        want = os.environ.get("SIM_HEIGHT_FIELD", "numba")
+        ok = want != "numpy" and importlib.util.find_spec("numba") is not None
+        _BACKEND[:] = ["numba" if ok else "numpy"]
+    return _BACKEND[0]
+
+
+def _use_kernel() -> bool:
+    return (_BACKEND[0] if _BACKEND else height_field_backend()) == "numba"
+
+
+def packed_height_field(part: Part) -> tuple[FloatArray, ...]:
+    """The part as the kernel's float64 tables (layout: ``simulators.optics.kernels``), cached per part."""
+    hit = _PACKED.get(id(part))
+    if hit is not None and hit[0] is part:
+        return hit[1]
+    from simulators.optics import kernels as kn
+
+    seam, bead, sub = part.seam, part.bead, part.substrate
+    seg = np.zeros((len(seam.segments), kn.SEG_COLS))
+    start = 0.0
+    for k, sg in enumerate(seam.segments):
+        if isinstance(sg, LineSegment):
+            ax, ay = sg.start_xy
+            length = max(sg.length_mm, 1e-12)
+            tx = (sg.end_xy[0] - ax) / length
+            ty = (sg.end_xy[1] - ay) / length
+            seg[k, :8] = (0.0, start, ax, ay, tx, ty, length, 0.0)
+        else:
+            sign = 1.0 if sg.sweep_rad >= 0 else -1.0
+            cx, cy = sg.center_xy
+            seg[k, :8] = (1.0, start, cx, cy, sg.radius_mm, sg.start_angle_rad, sign, abs(sg.sweep_rad))
+        seg[k, 8:] = seam._bounds[k][1:]
+        start += sg.length_mm
+    vec = np.zeros(kn.BEAD_LEN)
+    var = np.zeros((0, 4))
+    defects = np.zeros((0, 4))
+    if bead is not None:
+        peak = 1.0
+        k_skew = bead.family_param
+        if bead.family == "asymmetric" and abs(k_skew) >= 1e-9:
+            x_star = (-2.0 + math.sqrt(4.0 + 12.0 * k_skew * k_skew)) / (6.0 * k_skew)
+            peak = (1.0 - x_star**2) * (1.0 + k_skew * x_star)
+        vec[:11] = (
+            1.0,
+            kn.FAMILY_CODES[bead.family],
+            bead.family_param,
+            bead.width_mm,
+            bead.height_mm,
+            bead.lateral_offset_mm,
+            bead.start_taper_mm,
+            seam.length_mm,
+            bead.max_reach_mm(),
+            peak,
+            0.0,
+        )
+        rate, phase, amps = bead._variation_terms
+        var = np.ascontiguousarray(np.column_stack([rate, phase, amps]).reshape(-1, 4), dtype=np.float64)
+        defects = np.array(
+            [(kn.DEFECT_CODES[d.kind], d.s_mm, d.length_mm, d.magnitude) for d in bead.defects],
+            dtype=np.float64,
+        ).reshape(-1, 4)
+    if sub.kind == "cylinder":
+        ca, sa = math.cos(sub.axis_angle_rad), math.sin(sub.axis_angle_rad)
+        vec[11:] = (1.0, sub.radius_mm, ca, sa, 1.0 if sub.convex else 0.0)
+    blobs = np.array(
+        [(b.centre_xy[0], b.centre_xy[1], b.radius_mm, b.height_mm) for b in part.blobs], dtype=np.float64
+    ).reshape(-1, 4)
+    tables = (seg, vec, var, defects, blobs)
+    if len(_PACKED) >= _PACKED_MAX:
+        _PACKED.clear()
+    _PACKED[id(part)] = (part, tables)
+    return tables
+
+
+def _kernel_eval(
+    part: Part, x: ArrayLike, y: ArrayLike, mode: int, step_mm: float = 0.0
+) -> tuple[FloatArray, FloatArray]:
+    """Two outputs of the compiled height field at (x, y) (any shape, broadcast), as ``mode`` defines."""
+    if not _KERNEL:
+        from simulators.optics.kernels import height_field
+
+        _KERNEL.append(height_field)
+    xa = np.asarray(x, dtype=np.float64)
+    ya = np.asarray(y, dtype=np.float64)
+    shape = xa.shape
+    if ya.shape != shape:
+        shape = np.broadcast_shapes(xa.shape, ya.shape)
+        xa, ya = np.broadcast_to(xa, shape), np.broadcast_to(ya, shape)
+    xf = np.ascontiguousarray(xa).reshape(-1)
+    yf = np.ascontiguousarray(ya).reshape(-1)
+    out = _KERNEL[0](xf, yf, packed_height_field(part), mode, float(step_mm))
+    return out[0].reshape(shape), out[1].reshape(shape)
 
 
 # ---------------------------------------------------------------------------------------------- boards

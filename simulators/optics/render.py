@@ -39,7 +39,14 @@ from simulators.optics.imaging import (
 from simulators.optics.rig import Rig, default_rig
 from simulators.optics.scene import cast, occluded
 from simulators.optics.stripe import SectionTruth, Stripe, sample_stripe, section_truth
-from simulators.world import CalibrationBoard, Part, SegmentPlan, World, board_texture
+from simulators.world import (
+    CalibrationBoard,
+    Part,
+    SegmentPlan,
+    World,
+    board_texture,
+    height_field_backend,
+)
 from station.calibration.files import StereoCalibration
 from station.geometry import FloatArray, PinholeCamera, compose, invert, transform_points
 from station.measure.bead import bead_height_mm, bead_width_mm, cross_section_area_mm2
@@ -490,7 +497,7 @@ def _glue_layer(
     # Every later evaluation lies within the parallax shift (at most the glue's height along the ray) plus
     # the normals' 1 um step of (x0, y0): one segment plan serves them all (same numbers, fewer calls).
     plan = None
-    if part.bead is not None and len(part.seam.segments) > 1:
+    if part.bead is not None and len(part.seam.segments) > 1 and height_field_backend() != "numba":
         reach_mm = part.max_bead_height_mm() * back * np.sqrt(rx * rx + ry * ry) + 2e-3
         plan = part.seam.segment_plan(x0, y0, reach_mm)
     b, edge = part.glue_thickness_and_edge(x0, y0, AMBIENT_PROFILE_STEP_MM, plan)

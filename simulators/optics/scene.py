@@ -13,7 +13,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from simulators.world import CalibrationBoard, Part, SegmentPlan, World
+from simulators.world import (
+    CalibrationBoard,
+    Part,
+    SegmentPlan,
+    World,
+    height_field_backend,
+    packed_height_field,
+)
 from station.geometry import FloatArray, compose, invert
 
 MARCH_STEPS = 28
@@ -47,8 +54,8 @@ def _plan(
 ) -> SegmentPlan | None:
     """The seam segment closest to every point of each ray's bracket [t_lo, t_hi], where provable (exact
     results, fewer numpy calls per height-field evaluation); None for beadless or one-segment seams."""
-    if part.bead is None or len(part.seam.segments) < 2:
-        return None
+    if part.bead is None or len(part.seam.segments) < 2 or height_field_backend() == "numba":
+        return None  # (the compiled height field searches all segments at no extra numpy calls)
     mid = o + (0.5 * (t_lo + t_hi))[:, None] * d
     return part.seam.segment_plan(mid[:, 0], mid[:, 1], 0.5 * (t_hi - t_lo) * speed_xy)
 
@@ -93,8 +100,27 @@ def hit_part(
         return out
     idx, oo, dd, ts, t_top = idx[near], oo[near], dd[near], ts[near], t_top[near]
     margin, speed_xy = margin[near], speed_xy[near]
-    plan = _plan(part, oo, dd, t_top, ts, speed_xy)
     frac = np.linspace(0.0, 1.0, steps)
+    if height_field_backend() == "numba":
+        # the same march, bisection and regula falsi, compiled (simulators.optics.kernels)
+        from simulators.optics.kernels import march_hits
+
+        out[idx] = march_hits(
+            np.ascontiguousarray(oo),
+            np.ascontiguousarray(dd),
+            np.ascontiguousarray(t_top),
+            np.ascontiguousarray(ts),
+            np.ascontiguousarray(margin),
+            np.ascontiguousarray(speed_xy),
+            frac,
+            iters,
+            precise,
+            SMALL_BATCH_RAYS,
+            packed_height_field(part),
+            float(hmax),
+        )
+        return out
+    plan = _plan(part, oo, dd, t_top, ts, speed_xy)
     tt = t_top[:, None] + (ts - t_top)[:, None] * frac[None, :]
     pts = oo[:, None, :] + tt[..., None] * dd[:, None, :]
     # Points higher above the substrate than any glue can reach, or provably away from the glue (the margin
@@ -247,6 +273,20 @@ def occluded(world: World, frame2base: FloatArray, pts: FloatArray, eye: FloatAr
             continue
         sel = np.flatnonzero(near)
         frac = np.linspace(0.0, 1.0, 33)[1:]
+        if height_field_backend() == "numba":
+            from simulators.optics.kernels import shadow_blocked
+
+            blocked[sel] |= shadow_blocked(
+                np.ascontiguousarray(oo[sel]),
+                np.ascontiguousarray(dd[sel]),
+                np.ascontiguousarray(t_exit[sel]),
+                np.ascontiguousarray(margin[sel]),
+                np.linalg.norm(dd[sel, :2], axis=1),
+                np.ascontiguousarray(frac),
+                packed_height_field(part),
+                float(hmax),
+            )
+            continue
         tt = 1e-3 + t_exit[sel, None] * frac[None, :]
         p = oo[sel, None, :] + tt[..., None] * dd[sel, None, :]
         # Only points within the glue layer's reach of the substrate, and not provably away from the glue
@@ -262,3 +302,10 @@ def occluded(world: World, frame2base: FloatArray, pts: FloatArray, eye: FloatAr
         t, _ = hit_board(board, oo, dd)
         blocked |= (t > 1e-3) & (t < dist - 1e-3)
     return blocked
+
+
+if height_field_backend() == "numba":
+    # compile or load the kernels now, not in the first render (a camera trigger has a deadline)
+    from simulators.optics.kernels import warm_up
+
+    warm_up()

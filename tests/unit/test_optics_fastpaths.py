@@ -8,6 +8,7 @@ on small inputs, including the corner cases that made the fast path delicate.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import cv2
 import numpy as np
@@ -44,6 +45,7 @@ from simulators.world import (
     interp_many,
     random_part,
     random_seam,
+    set_height_field_backend,
 )
 from station.geometry import FloatArray, compose, invert, make_transform
 
@@ -193,12 +195,22 @@ def _random_rays(rng: np.random.Generator, part: Part, n: int) -> tuple[FloatArr
     return np.ascontiguousarray(np.broadcast_to(origin, d.shape)), d
 
 
+@pytest.fixture(params=["numpy", "numba"])
+def height_field(request: pytest.FixtureRequest) -> Iterator[str]:
+    """Run with the numpy height field (where the segment plans live) and with the compiled one."""
+    previous = set_height_field_backend(request.param)
+    try:
+        yield str(request.param)
+    finally:
+        set_height_field_backend("numba" if previous == "numba" else "numpy")
+
+
 @pytest.mark.parametrize(
     ("seed", "n_rays"), [(1, 40), (2, 300), (4, 40), (4, 2000), (5, 1500), (6, 120), (6, 1000)]
 )
-def test_ray_march_equals_the_reference_march(seed: int, n_rays: int) -> None:
+def test_ray_march_equals_the_reference_march(seed: int, n_rays: int, height_field: str) -> None:
     """Bisection (600 rays or more reach the glue) and 4-way sections (fewer), segment plans (multi-segment
-    seams: seeds 4 and 6), bracket ends reused by the regula falsi."""
+    seams: seeds 4 and 6), bracket ends reused by the regula falsi; numpy and compiled march."""
     rng = np.random.default_rng(seed)
     part = random_part(rng, defect_rate_per_m=20.0)
     if seed == 4:  # a joint between an arc and lines right under the rays
@@ -291,8 +303,11 @@ def test_box_splat_and_its_roi_match_the_full_frame_versions() -> None:
         assert roi_in_box(box, where, threshold, 6, shape) == roi_of(full, threshold, 6)
 
 
-def test_rendering_with_segment_plans_disabled_gives_the_same_pair(monkeypatch: pytest.MonkeyPatch) -> None:
-    """End to end: a multi-segment seam rendered with and without the closest-segment plans."""
+def test_rendering_with_segment_plans_disabled_gives_the_same_pair(
+    monkeypatch: pytest.MonkeyPatch, height_field: str
+) -> None:
+    """End to end: a multi-segment seam rendered with and without the closest-segment plans (the numpy
+    height field's; the compiled one takes none, and must not be changed by disabling them)."""
     seed = next(s for s in range(1001, 1100) if len(random_section_scene(s)[0].parts[0].seam.segments) > 1)
     fast = render_random_section(seed, bead_present=True)
 

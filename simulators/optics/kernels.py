@@ -1,0 +1,590 @@
+"""Compiled (numba) height field of a part: seam closest point, bead profile, cross-section, blobs, substrate.
+
+The ray marches, shadow tests, key-point refinement and glue layer evaluate the height field many times on
+small arrays, where numpy's per-call overhead costs more than the arithmetic. This kernel does one point at a
+time with the same formulas, in the same order, as the numpy code in ``simulators.world`` (which stays the
+reference: ``tests/unit/test_optics_kernels.py`` compares the two). No fastmath, so results agree to float
+rounding (~1e-14 mm); ``error_model="numpy"``: a division by zero gives inf/nan as in numpy instead of
+raising. No random numbers are drawn here.
+
+The part is packed once into float64 tables (``simulators.world.packed_height_field``); every entry point
+takes 1-D contiguous float64 coordinates, so each function compiles for exactly one signature.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import cast
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from station.geometry import FloatArray
+
+TWO_PI = 2.0 * math.pi
+
+# Layout of the packed tables (kept in one place; ``simulators.world`` fills them).
+# seg rows: kind (0 line, 1 arc), arclength at start, then
+#   line: ax, ay, tx, ty, length (max(L, 1e-12)), 0
+#   arc:  cx, cy, r, start angle, sign (+-1), |sweep|
+# then the segment's midpoint (x, y) and half its length (a bounding circle, for pruning)
+SEG_COLS = 11
+# Pruning slack (mm): far above the rounding of the midpoint and the distances, far below any real gap.
+PRUNE_SLACK_MM = 1e-9
+# bead vector: present (0/1), family code, family param, width, height, lateral offset, start taper,
+#   seam length, max reach, asymmetric peak, asymmetric x_star (unused), substrate kind (0 plane, 1 cylinder),
+#   cylinder radius, cos(axis), sin(axis), convex (0/1)
+BEAD_LEN = 16
+FAMILY_CODES = {"parabolic": 0, "elliptic": 1, "contact_angle": 2, "slumped": 3, "asymmetric": 4}
+# variation rows: rate (rad/mm), phase, amp width, amp height
+# defect rows: kind (0 gap, 1 neck, 2 blob, 3 offset), s, length, magnitude
+DEFECT_CODES = {"gap": 0, "neck": 1, "blob": 2, "offset": 3}
+# blob rows: cx, cy, radius, height
+
+MODE_SURFACE = 0  # out[0] = surface z (substrate + glue), out[1] = glue thickness (bead near the seam only)
+MODE_GLUE = 1  # out[0] = glue thickness, out[1] = signed distance to the glue edge (exact profile)
+MODE_GLUE_INTERP = 2  # as MODE_GLUE with the profile interpolated every ``step`` mm (see Bead)
+MODE_MARGIN = 3  # out[0] = lower bound of the distance to any glue
+MODE_CLOSEST = 4  # out[0] = arclength s, out[1] = signed lateral distance d
+
+
+@njit(cache=True, error_model="numpy")
+def _closest(seg: FloatArray, x: float, y: float) -> tuple[float, float]:
+    """Arclength and signed lateral distance of the closest seam point (ties: the earlier segment).
+
+    A segment lies within half its length of its midpoint, a point on it: a segment whose midpoint is
+    farther, less that half length, than the nearest midpoint (or the best distance found) cannot be the
+    closest and is skipped (as ``Seam.closest`` prunes)."""
+    best = np.inf
+    best_s = 0.0
+    best_d = 0.0
+    nseg = seg.shape[0]
+    upper = np.inf
+    if nseg > 1:
+        for k in range(nseg):
+            ex = x - seg[k, 8]
+            ey = y - seg[k, 9]
+            upper = min(upper, math.sqrt(ex * ex + ey * ey))
+    for k in range(nseg):
+        if nseg > 1:
+            ex = x - seg[k, 8]
+            ey = y - seg[k, 9]
+            lower = math.sqrt(ex * ex + ey * ey) - seg[k, 10] - PRUNE_SLACK_MM
+            if lower > upper or lower > best:
+                continue
+        start = seg[k, 1]
+        if seg[k, 0] == 0.0:
+            ax, ay, tx, ty, length = seg[k, 2], seg[k, 3], seg[k, 4], seg[k, 5], seg[k, 6]
+            px = x - ax
+            py = y - ay
+            along = px * tx + py * ty
+            proj = min(max(along, 0.0), length)
+            cross = tx * py - ty * px
+            beyond = along - proj
+            dist = math.sqrt(cross * cross + beyond * beyond)
+            lateral = math.copysign(dist, cross + 0.0)
+            s = start + proj
+        else:
+            cx, cy, r, a0, sign, sweep = seg[k, 2], seg[k, 3], seg[k, 4], seg[k, 5], seg[k, 6], seg[k, 7]
+            px = x - cx
+            py = y - cy
+            rho = math.sqrt(px * px + py * py)
+            rel = math.atan2(py, px) - a0
+            if sign < 0:
+                rel = -rel
+            rel -= TWO_PI * math.floor(rel * (1.0 / TWO_PI))
+            lateral = r - rho
+            if sign < 0:
+                lateral = -lateral
+            dist = abs(lateral)
+            if rel > sweep:
+                rel = sweep if rel - sweep < TWO_PI - rel else 0.0
+                phi = a0 + sign * rel
+                ex = px - r * math.cos(phi)
+                ey = py - r * math.sin(phi)
+                dist = math.sqrt(ex * ex + ey * ey)
+                lateral = dist if (rho < r) == (sign > 0) else -dist
+            s = start + r * rel
+        if dist < best:
+            best = dist
+            best_s = s
+            best_d = lateral
+    return best_s, best_d
+
+
+@njit(cache=True, error_model="numpy")
+def _window(s: float, lo: float, hi: float, taper: float) -> float:
+    a = min(max((s - lo) / taper, 0.0), 1.0)
+    b = min(max((hi - s) / taper, 0.0), 1.0)
+    return 0.5 * (1.0 - math.cos(math.pi * a)) * 0.5 * (1.0 - math.cos(math.pi * b))
+
+
+@njit(cache=True, error_model="numpy")
+def _bump(s: float, centre: float, length: float) -> float:
+    u = (s - centre) / max(length / 2.0, 1e-9)
+    if abs(u) < 1.0:
+        return 0.5 * (1.0 + math.cos(math.pi * u))
+    return 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _profile(bead: FloatArray, var: FloatArray, defects: FloatArray, s: float) -> tuple[float, float, float]:
+    """Width, height and lateral offset of the bead at arclength s (``Bead.profile_at``)."""
+    vw = 0.0
+    vh = 0.0
+    for i in range(var.shape[0]):
+        sn = math.sin(var[i, 0] * s + var[i, 1])
+        vw += var[i, 2] * sn
+        vh += var[i, 3] * sn
+    w = bead[3] * (1.0 + vw)
+    h = bead[4] * (1.0 + vh)
+    off = bead[5]
+    taper = bead[6]
+    length = bead[7]
+    if s < taper or s > length - taper:
+        ends = _window(s, 0.0, length, taper)
+        h = h * ends
+        w = w * math.sqrt(ends)
+    for i in range(defects.shape[0]):
+        kind, ds, dl, mag = defects[i, 0], defects[i, 1], defects[i, 2], defects[i, 3]
+        reach = dl / 2 + 1.5
+        if s < ds - reach or s > ds + reach:
+            continue
+        if kind == 0.0:
+            keep = 1.0 - _window(s, ds - dl / 2, ds + dl / 2, 1.5)
+            h = h * keep
+            w = w * math.sqrt(keep)
+        elif kind == 1.0:
+            bump = _bump(s, ds, dl)
+            h = h * (1.0 - mag * bump)
+            w = w * (1.0 - mag * bump)
+        elif kind == 2.0:
+            bump = _bump(s, ds, dl)
+            h = h * (1.0 + mag * bump)
+            w = w * (1.0 + mag * bump)
+        else:
+            off = off + mag * _bump(s, ds, dl)
+    return w, h, off
+
+
+@njit(cache=True, error_model="numpy")
+def _shape(family: float, xi: float, param: float, aspect: float, peak: float) -> float:
+    """Cross-section f(xi) (``profile_shape``)."""
+    if not abs(xi) < 1.0:
+        return 0.0
+    x = xi
+    if family == 0.0:
+        f = 1.0 - x * x
+    elif family == 1.0:
+        f = math.sqrt(max(1.0 - x * x, 0.0))
+    elif family == 2.0:
+        a = min(max(aspect, 1e-6), 0.999)
+        rc = (1.0 + a * a) / (2.0 * a)
+        f = (math.sqrt(max(rc * rc - x * x, 0.0)) - (rc - a)) / a
+    elif family == 3.0:
+        f = 1.0 - abs(x) ** param
+    elif abs(param) < 1e-9:
+        f = 1.0 - x * x
+    else:
+        f = (1.0 - x * x) * (1.0 + param * x) / peak
+    return max(f, 0.0)
+
+
+@njit(cache=True, error_model="numpy")
+def _thickness_edge(bead: FloatArray, w: float, h: float, off: float, d: float) -> tuple[float, float]:
+    if not (h > 0.02 and w > 0.05):  # PRESENT_HEIGHT_MM
+        return 0.0, -np.inf
+    half = max(w / 2.0, 1e-9)
+    f = _shape(bead[1], (d - off) / half, bead[2], h / half, bead[9])
+    return h * f, w / 2.0 - abs(d - off)
+
+
+@njit(cache=True, error_model="numpy")
+def _substrate_z(bead: FloatArray, x: float, y: float) -> float:
+    if bead[11] == 0.0:
+        return 0.0
+    r = bead[12]
+    q = min(abs(-bead[14] * x + bead[13] * y), 0.95 * r)
+    sag = r - math.sqrt(r * r - q * q)
+    return -sag if bead[15] != 0.0 else sag
+
+
+@njit(cache=True, error_model="numpy")
+def _node_below(nodes: FloatArray, lo: float, delta: float, s: float) -> int:
+    """The last j with nodes[j] <= s (nodes from ``lo`` every ``delta``, nodes[0] <= s < nodes[-1]): what
+    ``np.searchsorted(nodes, s, side="right") - 1`` gives, from a guess on the even spacing, then fixed."""
+    last = nodes.shape[0] - 2
+    j = min(max(int((s - lo) / delta), 0), last)
+    while j > 0 and nodes[j] > s:
+        j -= 1
+    while j < last and nodes[j + 1] <= s:
+        j += 1
+    return j
+
+
+@njit(cache=True, error_model="numpy")
+def _height_field(
+    x: FloatArray,
+    y: FloatArray,
+    seg: FloatArray,
+    bead: FloatArray,
+    var: FloatArray,
+    defects: FloatArray,
+    blobs: FloatArray,
+    mode: int,
+    step: float,
+) -> FloatArray:
+    """Evaluate the height field at points (x, y) (1-D, part frame); what ``out`` (2 x n) holds: MODE_*."""
+    n = x.shape[0]
+    out = np.empty((2, n))
+    has_bead = bead[0] != 0.0
+    s_all = np.empty(n)
+    d_all = np.empty(n)
+    if has_bead:
+        for i in range(n):
+            s_all[i], d_all[i] = _closest(seg, x[i], y[i])
+    if mode == MODE_CLOSEST:
+        for i in range(n):
+            out[0, i] = s_all[i]
+            out[1, i] = d_all[i]
+        return out
+    # interpolation nodes of the profile (``Bead.profile_interpolated``: np.linspace over the range of s)
+    interp = mode == MODE_GLUE_INTERP and has_bead and n >= 64
+    lo = 0.0
+    delta = 1.0
+    nodes = np.empty(0)
+    nw = np.empty(0)
+    nh = np.empty(0)
+    noff = np.empty(0)
+    if interp:
+        lo = s_all[0]
+        hi = s_all[0]
+        for i in range(n):
+            lo = min(lo, s_all[i])
+            hi = max(hi, s_all[i])
+        num = max(math.ceil((hi - lo) / step) + 1, 2)
+        delta = (hi - lo) / (num - 1)
+        nodes = np.empty(num)
+        nw = np.empty(num)
+        nh = np.empty(num)
+        noff = np.empty(num)
+        for j in range(num):
+            nodes[j] = j * delta + lo
+        nodes[num - 1] = hi
+        for j in range(num):
+            nw[j], nh[j], noff[j] = _profile(bead, var, defects, nodes[j])
+    reach = bead[8]
+    for i in range(n):
+        xi = x[i]
+        yi = y[i]
+        s = s_all[i]
+        d = d_all[i]
+        if mode == MODE_MARGIN:
+            m = abs(d) - reach if has_bead else np.inf
+            for b in range(blobs.shape[0]):
+                ex = xi - blobs[b, 0]
+                ey = yi - blobs[b, 1]
+                m = min(m, math.sqrt(ex * ex + ey * ey) - blobs[b, 2])
+            out[0, i] = m
+            out[1, i] = 0.0
+            continue
+        thick = 0.0
+        edge = -np.inf
+        if has_bead and (mode != MODE_SURFACE or abs(d) < reach):
+            if interp:
+                # np.interp's formula (``interp_many``)
+                if s < nodes[0]:
+                    w, h, off = nw[0], nh[0], noff[0]
+                elif s >= nodes[-1]:
+                    w, h, off = nw[-1], nh[-1], noff[-1]
+                else:
+                    j = _node_below(nodes, lo, delta, s)
+                    dx = s - nodes[j]
+                    if dx == 0.0:
+                        w, h, off = nw[j], nh[j], noff[j]
+                    else:
+                        dxp = nodes[j + 1] - nodes[j]
+                        w = (nw[j + 1] - nw[j]) / dxp * dx + nw[j]
+                        h = (nh[j + 1] - nh[j]) / dxp * dx + nh[j]
+                        off = (noff[j + 1] - noff[j]) / dxp * dx + noff[j]
+            else:
+                w, h, off = _profile(bead, var, defects, s)
+            thick, edge = _thickness_edge(bead, w, h, off, d)
+        for b in range(blobs.shape[0]):
+            ex = xi - blobs[b, 0]
+            ey = yi - blobs[b, 1]
+            r2 = (ex**2 + ey**2) / blobs[b, 2] ** 2
+            tb = blobs[b, 3] * (1.0 - r2) if r2 < 1.0 else 0.0
+            thick = max(thick, tb)
+            edge = max(edge, blobs[b, 2] - math.sqrt(ex * ex + ey * ey))
+        if mode == MODE_SURFACE:
+            out[0, i] = _substrate_z(bead, xi, yi) + thick
+            out[1, i] = thick
+        else:
+            out[0, i] = thick
+            out[1, i] = edge
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _surface_point(
+    seg: FloatArray,
+    bead: FloatArray,
+    var: FloatArray,
+    defects: FloatArray,
+    blobs: FloatArray,
+    x: float,
+    y: float,
+) -> float:
+    """Surface z at one point (``Part.surface_z``: substrate plus glue), as MODE_SURFACE."""
+    thick = 0.0
+    if bead[0] != 0.0:
+        s, d = _closest(seg, x, y)
+        if abs(d) < bead[8]:
+            w, h, off = _profile(bead, var, defects, s)
+            thick = _thickness_edge(bead, w, h, off, d)[0]
+    for b in range(blobs.shape[0]):
+        ex = x - blobs[b, 0]
+        ey = y - blobs[b, 1]
+        r2 = (ex**2 + ey**2) / blobs[b, 2] ** 2
+        tb = blobs[b, 3] * (1.0 - r2) if r2 < 1.0 else 0.0
+        thick = max(thick, tb)
+    return _substrate_z(bead, x, y) + thick
+
+
+@njit(cache=True, error_model="numpy")
+def _gap(
+    seg: FloatArray,
+    bead: FloatArray,
+    var: FloatArray,
+    defects: FloatArray,
+    blobs: FloatArray,
+    o: FloatArray,
+    d: FloatArray,
+    i: int,
+    t: float,
+) -> float:
+    """Height of ray i's point at t above the surface (< 0: inside the glue or below the substrate)."""
+    px = o[i, 0] + t * d[i, 0]
+    py = o[i, 1] + t * d[i, 1]
+    pz = o[i, 2] + t * d[i, 2]
+    return pz - _surface_point(seg, bead, var, defects, blobs, px, py)
+
+
+@njit(cache=True, error_model="numpy")
+def _march_hits(
+    o: FloatArray,
+    d: FloatArray,
+    t_top: FloatArray,
+    t_sub: FloatArray,
+    margin: FloatArray,
+    speed_xy: FloatArray,
+    frac: FloatArray,
+    iters: int,
+    precise: bool,
+    small_batch: int,
+    seg: FloatArray,
+    bead: FloatArray,
+    var: FloatArray,
+    defects: FloatArray,
+    blobs: FloatArray,
+    hmax: float,
+) -> FloatArray:
+    """``scene.hit_part``'s march, bisection and regula falsi, ray by ray, with the same formulas and the
+    same per-batch choice (fewer than ``small_batch`` bracketed rays: 4 sections per pass, else 2)."""
+    n = o.shape[0]
+    steps = frac.shape[0]
+    lo = np.empty(n)
+    hi = np.empty(n)
+    g_lo = np.full(n, np.nan)
+    g_hi = np.full(n, np.nan)
+    active = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        prev_t = 0.0
+        prev_g = np.nan
+        for j in range(steps):
+            t = t_top[i] + (t_sub[i] - t_top[i]) * frac[j]
+            g = np.nan
+            below = j == steps - 1  # the substrate hit bounds the search
+            px = o[i, 0] + t * d[i, 0]
+            py = o[i, 1] + t * d[i, 1]
+            pz = o[i, 2] + t * d[i, 2]
+            if pz - _substrate_z(bead, px, py) <= hmax and margin[i] - (t_sub[i] - t) * speed_xy[i] < 0.05:
+                g = pz - _surface_point(seg, bead, var, defects, blobs, px, py)
+                below = below or g <= 0.0
+            if below:
+                hi[i] = t
+                g_hi[i] = g
+                if j > 0:
+                    lo[i] = prev_t
+                    g_lo[i] = prev_g
+                    active[i] = True
+                else:
+                    lo[i] = t
+                break
+            prev_t = t
+            prev_g = g
+    n_active = 0
+    for i in range(n):
+        if active[i]:
+            n_active += 1
+    m = 3 if n_active < small_batch else 1
+    passes = math.ceil(iters / math.log2(m + 1))
+    for i in range(n):
+        if not active[i]:
+            continue
+        a, b, ga, gb = lo[i], hi[i], g_lo[i], g_hi[i]
+        for _ in range(passes):
+            if m == 1:
+                mid = a + (b - a) * 0.5
+                g = _gap(seg, bead, var, defects, blobs, o, d, i, mid)
+                if g <= 0.0:
+                    b, gb = mid, g
+                else:
+                    a, ga = mid, g
+            else:
+                width = b - a
+                prev_t, prev_g = a, ga
+                hit = False
+                for q in range(1, m + 1):
+                    tq = a + width * (q / (m + 1))
+                    g = _gap(seg, bead, var, defects, blobs, o, d, i, tq)
+                    if g <= 0.0:
+                        a, ga = prev_t, prev_g
+                        b, gb = tq, g
+                        hit = True
+                        break
+                    prev_t, prev_g = tq, g
+                if not hit:
+                    a, ga = prev_t, prev_g
+        if precise:
+            if math.isnan(ga):
+                ga = _gap(seg, bead, var, defects, blobs, o, d, i, a)
+            if math.isnan(gb):
+                gb = _gap(seg, bead, var, defects, blobs, o, d, i, b)
+            side = 0
+            for _ in range(5):  # FALSI_ITERS
+                denom = ga - gb
+                x = a + (b - a) * ga / denom if denom > 0 else 0.5 * (a + b)
+                x = min(max(x, a), b)
+                g = _gap(seg, bead, var, defects, blobs, o, d, i, x)
+                if g <= 0.0:
+                    b = x
+                    gb = g
+                    if side == -1:
+                        ga = 0.5 * ga
+                    side = 1
+                else:
+                    a = x
+                    if side == 1:
+                        gb = 0.5 * gb
+                    ga = g
+                    side = -1
+        hi[i] = b
+    return hi
+
+
+@njit(cache=True, error_model="numpy")
+def _shadow_blocked(
+    o: FloatArray,
+    d: FloatArray,
+    t_exit: FloatArray,
+    margin: FloatArray,
+    speed_xy: FloatArray,
+    frac: FloatArray,
+    seg: FloatArray,
+    bead: FloatArray,
+    var: FloatArray,
+    defects: FloatArray,
+    blobs: FloatArray,
+    hmax: float,
+) -> NDArray[np.bool_]:
+    """``scene.occluded``'s march through the glue layer: True where a point of a ray is inside the glue."""
+    n = o.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        for j in range(frac.shape[0]):
+            t = 1e-3 + t_exit[i] * frac[j]
+            if not margin[i] - t * speed_xy[i] < 0.05:
+                continue
+            px = o[i, 0] + t * d[i, 0]
+            py = o[i, 1] + t * d[i, 1]
+            pz = o[i, 2] + t * d[i, 2]
+            low = pz - _substrate_z(bead, px, py) <= hmax
+            if low and pz - _surface_point(seg, bead, var, defects, blobs, px, py) < -1e-6:
+                out[i] = True
+                break
+    return out
+
+
+# ------------------------------------------------------------------------------------- typed entry points
+# (numba's dispatchers carry no usable signature for mypy; these say what goes in and out)
+
+_HEIGHT_FIELD = cast(Callable[..., FloatArray], _height_field)
+_MARCH_HITS = cast(Callable[..., FloatArray], _march_hits)
+_SHADOW_BLOCKED = cast(Callable[..., NDArray[np.bool_]], _shadow_blocked)
+Tables = tuple[FloatArray, ...]  # (seg, bead, var, defects, blobs) from simulators.world.packed_height_field
+
+
+def height_field(x: FloatArray, y: FloatArray, tables: Tables, mode: int, step_mm: float) -> FloatArray:
+    """The height field at (x, y) (1-D contiguous float64); ``out`` (2 x n) holds what MODE_* says."""
+    return _HEIGHT_FIELD(x, y, *tables, mode, step_mm)
+
+
+def march_hits(
+    o: FloatArray,
+    d: FloatArray,
+    t_top: FloatArray,
+    t_sub: FloatArray,
+    margin: FloatArray,
+    speed_xy: FloatArray,
+    frac: FloatArray,
+    iters: int,
+    precise: bool,
+    small_batch: int,
+    tables: Tables,
+    hmax: float,
+) -> FloatArray:
+    """First-hit t per ray of ``scene.hit_part``'s bracket [t_top, t_sub] (see ``_march_hits``)."""
+    return _MARCH_HITS(o, d, t_top, t_sub, margin, speed_xy, frac, iters, precise, small_batch, *tables, hmax)
+
+
+def shadow_blocked(
+    o: FloatArray,
+    d: FloatArray,
+    t_exit: FloatArray,
+    margin: FloatArray,
+    speed_xy: FloatArray,
+    frac: FloatArray,
+    tables: Tables,
+    hmax: float,
+) -> NDArray[np.bool_]:
+    """Per shadow ray: whether it passes through glue before ``t_exit`` (see ``_shadow_blocked``)."""
+    return _SHADOW_BLOCKED(o, d, t_exit, margin, speed_xy, frac, *tables, hmax)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every entry point now, on tiny inputs of the real types.
+
+    Called when the renderer is imported, so the first render of a process (a virtual camera's first
+    trigger, which has a deadline) does not pay the compilation (~5-10 s CPU with a cold cache, ~0.2 s to
+    load a warm one). The tables have the layout and dtypes ``packed_height_field`` gives: one signature.
+    """
+    seg = np.zeros((1, SEG_COLS))
+    seg[0, 6] = 1.0  # a 1 mm line along x
+    seg[0, 4] = 1.0
+    seg[0, 10] = 0.5
+    bead = np.zeros(BEAD_LEN)
+    bead[:10] = (1.0, 0.0, 0.5, 1.0, 0.5, 0.0, 0.1, 1.0, 0.6, 1.0)
+    tables = (seg, bead, np.zeros((1, 4)), np.zeros((1, 4)), np.zeros((0, 4)))
+    x = np.full(1, 0.5)
+    height_field(x, x, tables, MODE_GLUE_INTERP, 0.05)
+    o = np.array([[0.5, 0.0, 10.0]])
+    d = np.array([[0.0, 0.0, -1.0]])
+    t = np.full(1, 10.0)
+    march_hits(
+        o, d, np.zeros(1), t, np.zeros(1), np.zeros(1), np.linspace(0.0, 1.0, 3), 2, True, 600, tables, 1.0
+    )
+    shadow_blocked(o, d, t, np.zeros(1), np.zeros(1), np.linspace(0.0, 1.0, 3), tables, 1.0)
