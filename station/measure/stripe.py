@@ -399,10 +399,11 @@ class StripeCloud:
     """Triangulated stripe points (left camera frame, mm) with where they came from.
 
     ``from_left`` marks points seeded by a left stripe centre, the others were seeded on the right;
-    ``monocular`` marks points placed by intersecting one camera's ray with the laser plane (where the stripe
-    runs along the epipolar lines and stereo is ill-conditioned), each verified by a stripe centre in the
-    other image at its projection. ``coverage_left`` / ``coverage_right``: the fraction of each image's
-    centres that ended up as a point.
+    ``monocular`` marks points placed by intersecting one camera's ray with the laser plane: where the stripe
+    runs along the epipolar lines and stereo is ill-conditioned (verified by a stripe centre in the other
+    image at its projection), or where one camera's stripe goes on after the other's stopped (verified by
+    continuity with that camera's own placed stripe). ``coverage_left`` / ``coverage_right``: the fraction
+    of each image's centres that ended up as a point.
     """
 
     points_mm: FloatArray
@@ -453,6 +454,104 @@ def _nearest_px(a: FloatArray, b: FloatArray) -> FloatArray:
     return out
 
 
+def _own_run_continuations(
+    ideal: StereoRig,
+    side: str,
+    und: FloatArray,
+    accepted: NDArray[np.bool_],
+    pts_mm: FloatArray,
+    origin: FloatArray,
+    normal: FloatArray,
+    tol_mm: float,
+    *,
+    link_px: float = 1.6,
+    reach_px: float = 6.0,
+    neighbours: int = 8,
+) -> tuple[NDArray[np.int64], FloatArray]:
+    """One camera's centres that continue its own accepted stripe, placed on the laser plane along their rays.
+
+    Stereo needs the stripe in both images, so where one camera loses it first (the bead hides the substrate
+    next to a toe from it, or the speckle of the frame ends its run a pixel or two earlier) the stereo stripe
+    stops where the later of the two cameras stops. A centre not yet placed is added when it is linked to
+    the camera's accepted centres through its own centres (each within ``link_px`` of the next, at most
+    ``reach_px`` from an accepted one), and its ray meets the laser plane within ``tol_mm`` of the straight
+    line through the ``neighbours`` nearest accepted points of the same camera, beyond their span. Returns
+    (indices into ``und``, points mm).
+    """
+    none = (np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
+    acc_idx = np.nonzero(accepted)[0]
+    cand = np.nonzero(~accepted)[0]
+    if len(acc_idx) < neighbours or len(cand) == 0:
+        return none
+    # squared distances, candidates x placed centres (float32: a few hundred x a few hundred)
+    diff = und[cand, None, :].astype(np.float32) - und[None, acc_idx, :].astype(np.float32)
+    d_ca = np.min(diff[:, :, 0] ** 2 + diff[:, :, 1] ** 2, axis=1)
+    keep = d_ca <= reach_px**2
+    cand, d_ca = cand[keep], d_ca[keep]
+    if len(cand) == 0:
+        return none
+    # linked through the camera's own centres: grow from the placed ones, one link at a time
+    dcc = und[cand, None, :] - und[None, cand, :]
+    d_cc = dcc[:, :, 0] ** 2 + dcc[:, :, 1] ** 2 <= link_px**2
+    linked = d_ca <= link_px**2
+    for _ in range(int(np.ceil(reach_px / 0.5))):
+        grown = linked | np.any(d_cc[:, linked], axis=1)
+        if np.array_equal(grown, linked):
+            break
+        linked = grown
+    cand = cand[linked]
+    if len(cand) == 0:
+        return none
+    placed = ray_plane_points(ideal, und[cand], side, origin, normal)
+    acc_pts = pts_mm[acc_idx]
+    dist = np.linalg.norm(placed[:, None, :] - acc_pts[None, :, :], axis=2)
+    near = acc_pts[np.argpartition(dist, neighbours - 1, axis=1)[:, :neighbours]]  # k x neighbours x 3
+    centre = near.mean(axis=1)
+    _, _, vt = np.linalg.svd(near - centre[:, None, :], full_matrices=False)
+    direction = vt[:, 0, :]
+    rel = placed - centre
+    along = np.einsum("kj,kj->k", rel, direction)
+    off = np.linalg.norm(rel - along[:, None] * direction, axis=1)
+    span = np.einsum("knj,kj->kn", near - centre[:, None, :], direction)
+    beyond = (along > span.max(axis=1)) | (along < span.min(axis=1))
+    ok = (off <= tol_mm) & beyond
+    return cand[ok], placed[ok]
+
+
+def _consistent_with_other(
+    proj_px: FloatArray,
+    other_und: FloatArray,
+    other_normals: FloatArray,
+    agree_px: float,
+    *,
+    near_px: float = 2.5,
+    line_px: float = 0.7,
+) -> NDArray[np.bool_]:
+    """Whether single-camera points are consistent with the other image at their projections (undistorted).
+
+    The projection must lie within the other image's stripe (between its first and last centres along the
+    stripe): past its end the other image was not searched, which says nothing. There, a point the other
+    camera cannot see (the bead hides it, or the stripe is too dark there) images where the other camera
+    sees no stripe: its ray to the point crosses the laser plane only at the point, so whatever hides it is
+    not lit. A point is therefore consistent when the other image has a centre within ``agree_px`` (it sees
+    it), or no centre within ``near_px``, or a centre within ``near_px`` whose own stripe runs through the
+    projection (within ``line_px`` across it: the other image's run stops just short of the point). Centres
+    nearby that all pass beside the projection (another stripe) contradict the point.
+    """
+    if len(other_und) < 2 or len(proj_px) == 0:
+        return np.zeros(len(proj_px), dtype=bool)
+    lo, hi = other_und.min(axis=0), other_und.max(axis=0)
+    axis = int(np.argmax(hi - lo))
+    out = (proj_px[:, axis] > lo[axis] + 1.0) & (proj_px[:, axis] < hi[axis] - 1.0)
+    offsets = proj_px[:, None, :] - other_und[None, :, :]  # n x m x 2
+    dist = np.linalg.norm(offsets, axis=2)
+    seen = dist.min(axis=1) <= agree_px
+    across = np.abs(np.einsum("nmk,mk->nm", offsets, other_normals))
+    near = dist <= near_px
+    along = np.any(near & (across <= line_px), axis=1)
+    return out & (seen | ~np.any(near, axis=1) | along)
+
+
 def triangulate_stripes(
     rig: StereoRig,
     left: StripeCurve,
@@ -462,6 +561,7 @@ def triangulate_stripes(
     agree_px: float = 1.5,
     monocular: bool = True,
     mono_agree_px: float = 0.7,
+    continue_runs: bool = True,
 ) -> StripeCloud:
     """Stereo-match two stripes along their epipolar lines, triangulate, and complete them by the laser plane.
 
@@ -472,6 +572,10 @@ def triangulate_stripes(
        crossings along a stripe that runs with the epipolar line fail one of the two).
     4. With ``monocular``, every remaining centre is placed on the plane along its own ray, if the other
        image has a stripe centre within ``mono_agree_px`` of where that point projects.
+    5. With ``continue_runs``, a camera's centres that continue its own placed stripe beyond where the other
+       camera lost it (occlusion by the bead next to a toe, or a run that the other image's speckle ended
+       earlier) are placed on the plane along their rays, when they stay on the line of that stripe and the
+       other image does not contradict them (:func:`_own_run_continuations`, :func:`_consistent_with_other`).
 
     All of it runs in undistorted pixels: each image's centres are undistorted once.
     """
@@ -543,6 +647,29 @@ def triangulate_stripes(
             idx = rest_r[_nearest_px(pred_l[rest_r], und_l) <= mono_agree_px]
             pts[idx], ul[idx], mono[idx] = plane_pts[idx], pred_l[idx], True
     final = keep | mono
+    if continue_runs:
+        # 5. single-camera points that continue a camera's own stripe past where the other camera lost it
+        for side, lo_i, hi_i, und_s in (("left", 0, n_left, und_l), ("right", n_left, len(ul), und_r)):
+            add, add_pts = _own_run_continuations(
+                ideal, side, und_s, final[lo_i:hi_i], pts[lo_i:hi_i], origin, normal, tol
+            )
+            if len(add):
+                proj_l, proj_r = ideal.project(add_pts)
+                # the other camera must not see the stripe near, but off, where the point would image
+                other, other_und = (right, und_r) if side == "left" else (left, und_l)
+                clear = _consistent_with_other(
+                    proj_r if side == "left" else proj_l, other_und, other.normal_px, mono_agree_px
+                )
+                add, add_pts, proj_l, proj_r = add[clear], add_pts[clear], proj_l[clear], proj_r[clear]
+            if len(add):
+                idx = lo_i + add
+                pts[idx] = add_pts
+                if side == "left":
+                    ur[idx] = proj_r
+                else:
+                    ul[idx] = proj_l
+                mono[idx] = True
+                final[idx] = True
     return StripeCloud(
         pts[final],
         _undistorted_to_pixels(rig, "left", ul[final]),

@@ -37,13 +37,18 @@ class ToeSettings:
     # Inside a gap between flank and substrate: "substrate" (where the stripe resumes on the substrate, the
     # data's own toe), "seed" (the refined cascade point, clamped to the gap) or "flank" (extrapolation).
     gap_toe: str = "substrate"
-    gap_min_mm: float = 0.25  # a stretch without stripe longer than this ...
-    gap_min_blurs: float = 2.5  # ... and than this many blurs, next to a toe, is a gap
+    gap_min_mm: float = 0.12  # a stretch without stripe longer than this ...
+    gap_min_blurs: float = 1.2  # ... and than this many blurs is a gap, if it ends on the substrate
+    long_gap_mm: float = 0.25  # longer than this and than ...
+    long_gap_blurs: float = 2.5  # ... this many blurs, it may end up to 3 band floors above it (blur)
     gap_end_steps: float = 1.0  # the toe lies this many point spacings inward of the substrate end of a gap
     steep_landing: bool = True  # a flank that drops through the fit band between two samples lands at its toe
     exclusion_blurs: float = 1.5  # flank points nearer the toe than this many blurs are rounded by the blur
     min_side_mm: float = 0.4  # a substrate side shorter than this is "not visible"
     noise_floor_mm: float = 0.004
+    # a point this much lower than the profile on both sides within ghost_reach_mm is a ghost (ghost_points)
+    ghost_drop_mm: float = 0.1
+    ghost_reach_mm: float = 0.06
 
 
 @dataclass
@@ -164,6 +169,33 @@ def _flank_toe(
     return toe
 
 
+def ghost_points(s: FloatArray, h: FloatArray, *, reach_mm: float, drop_mm: float) -> NDArray[np.bool_]:
+    """Points far under the profile on both sides: reflections of the stripe, not the surface.
+
+    The section of a bead is a single-valued curve over s (the laser meets the surface once at each place
+    along the stripe), so a point with higher points on both sides within ``reach_mm`` along s, each more
+    than ``drop_mm`` above it, is a secondary stripe: glossy glue reflects the laser onto the substrate under
+    it, and where the reflection triangulates into the laser plane it sits under the bead's top, near the
+    substrate height, and became the foot of a flank (a toe 1.5 mm inside the bead in 2 of 4 re-renders of
+    a bead). A toe has higher points on its inner side only, so it is never one. ``s`` is sorted.
+    """
+    n = len(s)
+    if n < 3:
+        return np.zeros(n, dtype=bool)
+    idx = np.arange(n)
+    lo = np.searchsorted(s, s - reach_mm, side="left")
+    hi = np.searchsorted(s, s + reach_mm, side="right")
+    left_max = np.full(n, -np.inf)
+    right_max = np.full(n, -np.inf)
+    for k in range(1, int(max(np.max(idx - lo), np.max(hi - 1 - idx), 0)) + 1):
+        has_left = idx - k >= lo
+        left_max[has_left] = np.maximum(left_max[has_left], h[idx[has_left] - k])
+        has_right = idx + k <= hi - 1
+        right_max[has_right] = np.maximum(right_max[has_right], h[idx[has_right] + k])
+    out: NDArray[np.bool_] = (left_max > h + drop_mm) & (right_max > h + drop_mm)
+    return out
+
+
 def substrate_end_toe(s: FloatArray, g: int, *, steps: float = 1.0) -> float:
     """The toe of a flank whose stripe breaks off before the substrate: where the stripe resumes on the
     substrate, moved ``steps`` point spacings back towards the bead.
@@ -261,6 +293,12 @@ def analyse_section(
     above_floor = height >= -max(5.0 * noise, 0.03)
     if np.sum(above_floor) >= cfg.min_points and not np.all(above_floor):
         s, r, pts, height = s[above_floor], r[above_floor], pts[above_floor], height[above_floor]
+    if cfg.ghost_drop_mm > 0:
+        real = ~ghost_points(
+            s, height, reach_mm=cfg.ghost_reach_mm, drop_mm=max(cfg.ghost_drop_mm, 10.0 * noise)
+        )
+        if np.sum(real) >= cfg.min_points and not np.all(real):
+            s, r, pts, height = s[real], r[real], pts[real], height[real]
 
     # --- apex and the bead run around it
     k_smooth = 5 if len(height) >= 15 else 1
@@ -290,6 +328,7 @@ def analyse_section(
     toes: list[float] = []
     bead_ends: list[FloatArray | None] = []  # B (C) where the stripe breaks between bead and substrate
     gap_mm = max(cfg.gap_min_mm, cfg.gap_min_blurs * cfg.blur_mm)
+    long_gap_mm = max(cfg.long_gap_mm, cfg.long_gap_blurs * cfg.blur_mm)
     for outward, side_name in ((-1, "left"), (1, "right")):
         idx = np.arange(i_apex, -1, -1) if outward < 0 else np.arange(i_apex, len(s))
         toe = _flank_toe(
@@ -314,7 +353,10 @@ def analyse_section(
         # the gap nearest the substrate (the last going outward) that spans a drop from flank to substrate
         for g in jumps[::-1]:
             h_in, h_out = float(h_side[g]), float(h_side[g + 1])
-            if h_in >= lo and h_out < 3.0 * lo:
+            # a long hole may end a little above the substrate (blur); a short one is a gap only if it lands
+            # on the substrate, else it is a sampling hole in a shallow flank
+            long_gap = abs(float(s_side[g + 1] - s_side[g])) > long_gap_mm
+            if h_in >= lo and h_out < (3.0 * lo if long_gap else lo):
                 flags.append(f"{side_name}_stripe_gap")
                 s_in, s_out = float(s_side[g]), float(s_side[g + 1])
                 lo_s, hi_s = min(s_in, s_out), max(s_in, s_out)

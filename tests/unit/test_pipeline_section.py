@@ -7,7 +7,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from station.measure.bead import A, B, C, D, E, bead_height_mm, bead_width_mm
-from station.measure.toes import ToeSettings, analyse_section, safe_analyse_section, substrate_end_toe
+from station.measure.toes import (
+    ToeSettings,
+    analyse_section,
+    ghost_points,
+    safe_analyse_section,
+    substrate_end_toe,
+)
 
 # A section frame placed 200 mm in front of the camera: x across the bead, z up towards the camera.
 ROT = Rotation.from_rotvec([2.6, 0.3, -0.2]).as_matrix()
@@ -140,10 +146,10 @@ def test_substrate_end_toe_steps_back_towards_the_bead() -> None:
 
 def test_a_flank_too_steep_to_sample_lands_at_its_toe() -> None:
     x = np.arange(-8.0, 8.0, 0.02)
-    z = np.where(np.abs(x) < 1.5, 1.0 * (1 - np.abs(x / 1.5) ** 6), 0.0)  # slumped: steep toes at +-1.5
+    z = np.where(np.abs(x) < 1.5, 1.0 * (1 - np.abs(x / 1.5) ** 20), 0.0)  # slumped: steep toes at +-1.5
     # no stripe on the flank between 3 % and 55 % of the height: a hole shorter than a gap, across the band
     hole = (np.abs(x) < 1.5) & (z > 0.03) & (z < 0.55)
-    assert float(np.ptp(x[hole & (x < 0)])) < 0.25
+    assert float(np.ptp(x[hole & (x < 0)])) + 0.02 < ToeSettings().gap_min_mm
     seed = truth_keypoints(width=3.0, height=1.0)
     cloud = to_cam(x[~hole], z[~hole])
     sec = analyse_section(cloud, initial_keypoints_mm=seed, settings=SHARP)
@@ -187,3 +193,84 @@ def test_too_few_or_degenerate_points_give_no_section() -> None:
     same = np.tile([[1.0, 2.0, 200.0]], (40, 1))
     assert safe_analyse_section(same) is None or np.all(np.isnan(safe_analyse_section(same).keypoints_mm))  # type: ignore[union-attr]
     assert safe_analyse_section(np.full((40, 3), np.nan)) is None
+
+
+def steep_toe_cloud(
+    straggler: bool = True, noise: float = 0.0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """A slumped bead (width 3 mm, height 1 mm, steep toes at +-1.5 mm) whose stripe is missing from the
+    substrate up to 45 % of the height: 0.12 mm of flank, a hole shorter than the old 0.25 mm gap. With
+    ``straggler``, a second centre beside the last flank sample at almost the same height (a point from the
+    other camera), as in rendered sections: the band then holds two points of equal height."""
+    x = np.arange(-8.0, 8.0, 0.03)
+    z = np.where(np.abs(x) < 1.5, 1.0 * (1 - np.abs(x / 1.5) ** 5), 0.0)
+    hole = (np.abs(x) < 1.5) & (z < 0.45)
+    xs, zs = x[~hole], z[~hole]
+    if straggler:
+        last = np.nonzero(np.abs(xs) < 1.5)[0][[0, -1]]
+        xs = np.concatenate([xs, xs[last] + np.sign(xs[last]) * 0.025])
+        zs = np.concatenate([zs, zs[last] + 0.002])
+    zs = zs + np.random.default_rng(seed).normal(0.0, noise, zs.shape)
+    return to_cam(xs, zs), truth_keypoints(width=3.0, height=1.0)
+
+
+def test_a_short_hole_between_a_steep_flank_and_the_substrate_is_a_gap() -> None:
+    cloud, seed = steep_toe_cloud()
+    sec = analyse_section(cloud, initial_keypoints_mm=seed, settings=ToeSettings(blur_mm=0.05))
+    assert sec is not None
+    assert {"left_stripe_gap", "right_stripe_gap"} <= set(sec.flags)
+    assert bead_width_mm(sec.keypoints_mm) == pytest.approx(3.0, abs=0.05)
+    # with the old threshold (0.25 mm, 2.5 blurs) the hole was no gap: the two band points of equal height
+    # gave a flank line that ran back into the bead, and the toe was clamped to the last flank sample
+    old = analyse_section(
+        cloud,
+        initial_keypoints_mm=seed,
+        settings=ToeSettings(blur_mm=0.05, gap_min_mm=0.25, gap_min_blurs=2.5),
+    )
+    assert old is not None
+    assert bead_width_mm(old.keypoints_mm) < 3.0 - 0.2
+
+
+def test_steep_toes_with_short_holes_are_repeatable_under_fresh_noise() -> None:
+    widths = []
+    for k in range(6):
+        cloud, seed = steep_toe_cloud(noise=0.01, seed=20 + k)
+        sec = analyse_section(cloud, initial_keypoints_mm=seed, settings=ToeSettings(blur_mm=0.06))
+        assert sec is not None
+        widths.append(bead_width_mm(sec.keypoints_mm))
+    assert float(np.std(widths, ddof=1)) < 0.01
+    assert abs(float(np.mean(widths)) - 3.0) < 0.05
+
+
+def test_a_reflection_under_the_bead_is_not_taken_for_the_substrate() -> None:
+    x, z = profile()
+    # glossy glue reflects the stripe onto the substrate; the reflection triangulates into the laser plane
+    # under the bead's right flank, at about the substrate's height, over 0.1 mm
+    ghost_x = np.arange(1.2, 1.3, 0.02)
+    ghost_z = np.full_like(ghost_x, 0.005)
+    cloud = to_cam(np.concatenate([x, ghost_x]), np.concatenate([z, ghost_z]))
+    sec = analyse_section(cloud, initial_keypoints_mm=truth_keypoints(), settings=SHARP)
+    assert sec is not None
+    assert bead_width_mm(sec.keypoints_mm) == pytest.approx(6.0, abs=0.03)
+    kept = analyse_section(
+        cloud, initial_keypoints_mm=truth_keypoints(), settings=ToeSettings(blur_mm=0.01, ghost_drop_mm=0.0)
+    )
+    assert kept is not None
+    assert bead_width_mm(kept.keypoints_mm) < 6.0 - 1.0  # the ghost became the right flank's foot
+
+
+def test_ghost_points_need_higher_points_on_both_sides() -> None:
+    s = np.array([0.0, 0.02, 0.04, 0.06, 0.08, 0.10])
+    h = np.array([0.5, 0.5, 0.0, 0.5, 0.0, 0.0])  # a dip at 0.04; a steep toe at 0.08
+    ghosts = ghost_points(s, h, reach_mm=0.05, drop_mm=0.1)
+    assert ghosts.tolist() == [False, False, True, False, False, False]
+
+
+def test_a_short_hole_in_a_shallow_flank_is_no_gap() -> None:
+    x, z = profile()
+    # a sampling hole of 0.15 mm in the left flank, from 19 % down to 10 % of the height: not on the substrate
+    keep = ~((x > -2.85) & (x < -2.7))
+    sec = analyse_section(to_cam(x[keep], z[keep]), initial_keypoints_mm=truth_keypoints(), settings=SHARP)
+    assert sec is not None
+    assert "left_stripe_gap" not in sec.flags
+    assert np.linalg.norm(sec.keypoints_mm[D] - truth_keypoints()[D]) < 0.05

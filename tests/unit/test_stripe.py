@@ -145,3 +145,67 @@ def test_triangulation_needs_two_curves(pair) -> None:  # type: ignore[no-untype
     rig = pair.stereo.rig
     empty = extract_centres(np.zeros((10, 10), np.uint8))
     assert len(triangulate_stripes(rig, empty, empty).points_mm) == 0
+
+
+def occluded_toe_pair(pair, occluded_px: float):  # type: ignore[no-untyped-def]
+    """Black glue beside the right toe E (no stripe on the flank next to it, in both images), and the bead
+    hiding ``occluded_px`` of the substrate next to E from the right camera only."""
+    kl = np.asarray(pair.truth["keypoints_left_px"])
+    kr = np.asarray(pair.truth["keypoints_right_px"])
+    left, right = pair.left.copy(), pair.right.copy()
+    background = int(np.median(pair.left))
+    for img, k in ((left, kl), (right, kr)):
+        img[:, int(k[4, 0]) - 25 : round(float(k[4, 0]))] = background
+    right[:, round(float(kr[4, 0])) : round(float(kr[4, 0]) + occluded_px)] = background
+
+    def box(k: np.ndarray) -> tuple[float, float, float, float]:
+        return (k[:, 0].min() - 60, k[:, 1].min() - 20, k[:, 0].max() + 60, k[:, 1].max() + 20)
+
+    return extract_centres(left, box(kl)), extract_centres(right, box(kr))
+
+
+def test_a_camera_s_own_stripe_is_continued_where_the_other_camera_lost_it(pair) -> None:  # type: ignore[no-untyped-def]
+    rig, w2l = synthetic_rig()
+    curve_l, curve_r = occluded_toe_pair(pair, 10.0)
+    toe_x = float(transform_points(invert(w2l), np.asarray(pair.truth["keypoints_cam_mm"]))[4, 0])
+
+    def first_past_toe(world: np.ndarray) -> float:
+        past = (world[:, 0] > toe_x - 0.02) & (world[:, 0] < toe_x + 2.0)
+        return float(world[past, 0].min() - toe_x)
+
+    before = transform_points(
+        invert(w2l), triangulate_stripes(rig, curve_l, curve_r, continue_runs=False).points_mm
+    )
+    after = transform_points(invert(w2l), triangulate_stripes(rig, curve_l, curve_r).points_mm)
+    # the stereo stripe resumes where the right camera sees the substrate again (~0.6 mm out); the left
+    # camera's own stripe, placed on the laser plane, brings it back towards the toe
+    assert first_past_toe(before) > 0.5
+    assert first_past_toe(after) < first_past_toe(before) - 0.2
+    # every point it adds lies in the laser plane (world y = 0) and on the substrate (world z = 0)
+    added = after[[not np.any(np.all(np.isclose(before, p), axis=1)) for p in after]]
+    assert len(added) >= 3
+    assert float(np.max(np.abs(added[:, 1]))) < 0.01
+    assert float(np.max(np.abs(added[:, 2]))) < 0.03
+    assert float(np.min(added[:, 0])) > toe_x - 0.02  # beyond the toe, never onto the bead
+
+
+def test_single_camera_points_that_the_other_image_contradicts_are_refused() -> None:
+    from station.measure.stripe import _consistent_with_other
+
+    # the other image's stripe: a horizontal run of centres from x = 100 to 140 at y = 50
+    xs = np.arange(100.0, 141.0)
+    other = np.column_stack([xs, np.full_like(xs, 50.0)])
+    normals = np.tile([0.0, 1.0], (len(xs), 1))
+    proj = np.array(
+        [
+            [120.2, 50.1],  # on a centre: the other image sees the point
+            [120.5, 52.0],  # 2 px beside its stripe: the other image sees the stripe elsewhere
+            [120.5, 58.0],  # far from any centre (the bead hides it from the other camera)
+            [150.0, 50.0],  # past the end of the other image's stripe: not searched there
+        ]
+    )
+    ok = _consistent_with_other(proj, other, normals, 0.7)
+    assert ok.tolist() == [True, False, True, False]
+    # a gap in the other stripe that the point lines up with: the other camera's run stops just short
+    gap = np.abs(xs - 120.0) > 3
+    assert _consistent_with_other(np.array([[122.0, 50.2]]), other[gap], normals[gap], 0.7).tolist() == [True]
