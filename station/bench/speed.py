@@ -185,48 +185,58 @@ def bench_serial(count: int) -> dict[str, Any]:
     return {"bench": "serial", "machine": machine(), "round_trip": rows}
 
 
+def _constant(pose: Any) -> Callable[[], Any]:
+    return lambda: pose
+
+
 def bench_trigger_to_pair(count: int, seed: int) -> dict[str, Any]:
     """Laser on, trigger, laser off through the board; the frame pair through the virtual camera and the
-    ``net`` camera driver, rendering included: what a section's capture costs in the simulated cell."""
+    ``net`` camera driver, rendering included: what a section's capture costs in the simulated cell.
+
+    Each trigger sees a different random section (scenes differ in cost by a factor of two), and the same
+    scene is then rendered alone, so the wire's share of the latency is the difference.
+    """
     from simulators.camera import VirtualStereoCameraServer
     from simulators.optics import random_section_scene
     from station.config import DeviceConfig, build_device
 
     _one_core()
-    world, cam2base, rig, _, _ = random_section_scene(seed)
     trigger_to_pair, render_only = [], []
     with _emulator("socket://127.0.0.1:0") as emulator:
-        server = VirtualStereoCameraServer(
-            lambda: cam2base,
-            world=world,
-            rig=rig,
-            seed=seed,
-            laser_source=lambda: emulator.last_trigger_power_pct > 0,
-        )
-        server.attach(emulator)
-        server.start()
         board = _board(emulator.url, heartbeat_ms=100)
-        camera = build_device(
-            "camera", DeviceConfig(backend="net", params={"url": server.url, "timeout_s": 5.0})
-        )
         try:
             for i in range(count + 1):
-                t0 = time.perf_counter()
-                board.set_laser(True, 100.0)
-                event = board.trigger(300, 0)
-                board.set_laser(False)
-                camera.wait_pair(event.trigger_id, timeout_s=30.0)
+                world, cam2base, rig, _, _ = random_section_scene(seed + i)
+                server = VirtualStereoCameraServer(
+                    _constant(cam2base),
+                    world=world,
+                    rig=rig,
+                    seed=seed + i,
+                    laser_source=lambda: emulator.last_trigger_power_pct > 0,
+                )
+                server.attach(emulator)
+                server.start()
+                camera = build_device(
+                    "camera", DeviceConfig(backend="net", params={"url": server.url, "timeout_s": 5.0})
+                )
+                try:
+                    t0 = time.perf_counter()
+                    board.set_laser(True, 100.0)
+                    event = board.trigger(300, 0)
+                    board.set_laser(False)
+                    camera.wait_pair(event.trigger_id, timeout_s=30.0)
+                    elapsed_s = time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    server.render(cam2base, laser_on=True)
+                    alone_s = time.perf_counter() - t0
+                finally:
+                    camera.close()
+                    server.stop()
                 if i:  # the first pair warms the renderer's caches
-                    trigger_to_pair.append(time.perf_counter() - t0)
-            render = server.render
-            for _ in range(min(count, 10)):
-                t0 = time.perf_counter()
-                render(cam2base, laser_on=True)
-                render_only.append(time.perf_counter() - t0)
+                    trigger_to_pair.append(elapsed_s)
+                    render_only.append(alone_s)
         finally:
-            camera.close()
             board.close()
-            server.stop()
     return {
         "bench": "trigger",
         "machine": machine(),

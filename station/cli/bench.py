@@ -51,7 +51,9 @@ def _speed(args: argparse.Namespace) -> int:
         doc = speed.bench_cascade(args.count, args.seed, args.models)
     elif verb == "io":
         doc = {**speed.bench_serial(args.count), **{"bench": "io"}}
-        doc["trigger"] = speed.bench_trigger_to_pair(args.pairs, args.seed)["trigger_to_pair"]
+        trigger = speed.bench_trigger_to_pair(args.pairs, args.seed)
+        doc["trigger_to_pair"] = trigger["trigger_to_pair"]
+        doc["render_only"] = trigger["render_only"]
     else:
         import tempfile
 
