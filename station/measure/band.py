@@ -15,12 +15,13 @@ Dim parts of the stripe (black glue on the bead) may be missed; the toes on the 
 and the caller adds a margin of at least a window's size. Works for any orientation (each column group
 contributes the top and bottom of its stripe pixels) and for a stripe broken into pieces (each piece
 counts). Returns ``None`` when nothing stripe-like is found; the caller decides what then (the cascade
-scans the whole image).
+scans the whole image). ``StripeBand.blocks`` also gives the rows per block of 16 columns, so the cascade
+can follow a tilted or curved stripe with column tiles instead of one rectangle over its whole row span.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,6 +37,9 @@ class StripeBand:
     col1: int
     threshold_grey: float
     groups_used: int
+    # per block of BLOCK_PX columns that holds stripe pixels: (col0, col1, row0, row1), inclusive, N x 4;
+    # None: only the bounding span is known (the cascade then scans that whole rectangle)
+    blocks: NDArray[np.int64] | None = field(default=None, compare=False, repr=False)
 
     @property
     def height_px(self) -> int:
@@ -47,6 +51,7 @@ class StripeBand:
 
 
 GROUP_PX = 4  # columns per group: four bool bytes are tested at once as one uint32
+BLOCK_PX = 16  # columns per block of the per-column row spans (``StripeBand.blocks``)
 
 
 @dataclass(frozen=True)
@@ -118,4 +123,30 @@ def find_stripe_band(image: NDArray[np.uint8], settings: BandSettings | None = N
         col1=int(min(width - 1, (groups[-1] + 1) * GROUP_PX - 1)),
         threshold_grey=float(threshold),
         groups_used=int(groups.size),
+        blocks=_block_spans(supported, r0, (height, width), (int(groups[0]), int(groups[-1]))),
     )
+
+
+def _block_spans(
+    supported: NDArray[np.bool_], row_offset: int, image_hw: tuple[int, int], lit_groups: tuple[int, int]
+) -> NDArray[np.int64]:
+    """(col0, col1, row0, row1) of the stripe pixels in each block of BLOCK_PX columns that has any.
+
+    Rows and columns are counted as for the band (first to last stripe row of the block, +1 for the pair
+    partner below; the first and last blocks cut to the first and last lit group), so the blocks together
+    span exactly the band's rectangle, and each holds its own part of the stripe.
+    """
+    per_block = BLOCK_PX // GROUP_PX  # 4 groups: their 4 bool bytes read as one uint32, as in _group_any
+    n_rows, n_groups = supported.shape
+    pad = (-n_groups) % per_block
+    if pad:
+        supported = np.concatenate([supported, np.zeros((n_rows, pad), dtype=bool)], axis=1)
+    lit = np.ascontiguousarray(supported).view(np.uint32) != 0
+    idx = np.nonzero(lit.any(axis=0))[0]
+    top = np.argmax(lit, axis=0)[idx] + row_offset
+    bottom = n_rows - 1 - np.argmax(lit[::-1], axis=0)[idx] + row_offset
+    col0 = np.maximum(idx * BLOCK_PX, lit_groups[0] * GROUP_PX)
+    col1 = np.minimum((idx + 1) * BLOCK_PX, (lit_groups[1] + 1) * GROUP_PX) - 1
+    height, width = image_hw
+    col1 = np.minimum(col1, width - 1)
+    return np.column_stack([col0, col1, top, np.minimum(height - 1, bottom + 1)]).astype(np.int64)

@@ -21,6 +21,10 @@ Speed (the same detections, faster):
   cells' values (an even start and an even interior length keep the stride-2 grid and the ceil-mode pooling
   exact) and the boxes are those of the whole image; no stripe found: the whole image is scanned.
   :meth:`Cascade.detect_in` restricts the scan to a region the same way (the stereo search).
+- Per-column tiles (``band_tiles``): the band also records the stripe's rows per 16-column block, so each
+  level is scanned as a staircase of column tiles, each with the rows its own columns' windows need (every
+  cell touching a block once, gaps of a broken stripe bridged), not as one rectangle as tall as a tilted or
+  curved stripe's whole row span. Tiles merge while one P-Net run is cheaper than two.
 - Band levels are INTER_AREA resamples read off the integral image (``area_level``); R-Net / O-Net crops
   of boxes at least the patch size likewise, all at once (``crop_patches``).
 - 'Union' NMS in OpenCV with identical results; R-Net / O-Net batches run in chunks of 32 (cache).
@@ -322,6 +326,94 @@ def band_cells(
     return (first, last) if last >= first else None
 
 
+def _cell_ranges(
+    lo_px: np.ndarray, hi_px: np.ndarray, source_px: int, level_px: int, margin_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`band_cells` for many spans at once: (first, last) arrays, last < first where none."""
+    n_cells = pnet_map_size(level_px)
+    step = source_px / level_px
+    a = (lo_px - margin_px) / step
+    b = (hi_px + 1.0 + margin_px) / step
+    first = np.maximum(0, np.floor((a - PNET_CELL_PX) / PNET_STRIDE_PX).astype(np.int64) + 1)
+    last = np.minimum(n_cells - 1, np.ceil(b / PNET_STRIDE_PX).astype(np.int64) - 1)
+    return first, last
+
+
+TILE_CELLS = 16  # tiles are planned from chunks of this many cell columns ...
+TILE_OVERHEAD_PX = 1200  # ... and merged while that costs fewer level pixels than one more P-Net run
+
+
+def band_tiles(
+    band: StripeBand, image_hw: tuple[int, int], level_hw: tuple[int, int], margin_px: float
+) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    """The P-Net cells of one level to scan, as disjoint tiles ((row first, last), (col first, last)).
+
+    The cell columns of the band's rectangle (:func:`band_cells`) are cut into chunks of TILE_CELLS; a chunk
+    gets the rows of the cells whose windows touch a stripe block (``band.blocks``, widened by
+    ``margin_px`` source pixels) that any of its columns' windows reach, so every cell that touches the
+    stripe is in exactly one tile. A chunk no block reaches (a gap in a broken stripe) gets the rows of the
+    chunks on both sides. Neighbouring chunks are merged while one P-Net run over both costs less than
+    two. A tilted or curved stripe is so scanned as a staircase instead of its whole row span; a level
+    where the blocks cannot save a run's overhead, or a band without blocks, is the one rectangle.
+    """
+    (height, width), (hs, ws) = image_hw, level_hw
+    r_cells = band_cells(band.row0, band.row1, height, hs, margin_px)
+    c_cells = band_cells(band.col0, band.col1, width, ws, margin_px)
+    if r_cells is None or c_cells is None:
+        return []
+    rect = [(r_cells, c_cells)]
+    blocks = band.blocks
+    if blocks is None or blocks.shape[0] < 2 or c_cells[1] - c_cells[0] < 2 * TILE_CELLS:
+        return rect
+    step_px = height / hs
+    spare_rows = (band.row1 - band.row0 + 1) / step_px / PNET_STRIDE_PX  # rows a tile could leave out ...
+    if spare_rows * (c_cells[1] - c_cells[0]) * PNET_STRIDE_PX**2 < 2 * TILE_OVERHEAD_PX:
+        return rect  # ... at best: not worth a second run
+    f64 = blocks.astype(np.float64)
+    c_first, c_last = _cell_ranges(f64[:, 0], f64[:, 1], width, ws, margin_px)
+    r_first, r_last = _cell_ranges(f64[:, 2], f64[:, 3], height, hs, margin_px)
+    k0 = np.arange(c_cells[0], c_cells[1] + 1, TILE_CELLS)
+    k1 = np.minimum(k0 + TILE_CELLS - 1, c_cells[1])
+    # blocks are in column order, so the ones reaching a chunk are a contiguous run of them
+    lo = np.searchsorted(c_last, k0, side="left").tolist()
+    hi = np.searchsorted(c_first, k1, side="right").tolist()
+    tops, bottoms = r_first.tolist(), r_last.tolist()
+    spans: list[tuple[int, int] | None] = [
+        (min(tops[i:j]), max(bottoms[i:j])) if j > i else None for i, j in zip(lo, hi, strict=True)
+    ]
+    for n, span in enumerate(spans):  # a gap: the rows of the reached chunks on both sides
+        if span is None:
+            before = next((t for t in reversed(spans[:n]) if t is not None), None)
+            after = next((t for t in spans[n + 1 :] if t is not None), None)
+            sides = [t for t in (before, after) if t is not None]
+            spans[n] = (min(t[0] for t in sides), max(t[1] for t in sides)) if sides else r_cells
+    return _merge_tiles(spans, k0.tolist(), k1.tolist())
+
+
+def _merge_tiles(
+    spans: list[tuple[int, int] | None], k0: list[int], k1: list[int]
+) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    """Chunks (rows spans[i], cell columns k0[i]..k1[i]) merged left to right while that is cheaper."""
+
+    def cost(r0: int, r1: int, c0: int, c1: int) -> int:  # level pixels P-Net reads, plus the run overhead
+        return (PNET_STRIDE_PX * (r1 - r0) + PNET_CELL_PX) * (
+            PNET_STRIDE_PX * (c1 - c0) + PNET_CELL_PX
+        ) + TILE_OVERHEAD_PX
+
+    tiles: list[tuple[int, int, int, int]] = []
+    for span, c0, c1 in zip(spans, k0, k1, strict=True):
+        assert span is not None
+        r0, r1 = span
+        if tiles:
+            p0, p1, q0, q1 = tiles[-1]
+            m0, m1 = min(p0, r0), max(p1, r1)
+            if cost(m0, m1, q0, c1) <= cost(p0, p1, q0, q1) + cost(r0, r1, c0, c1):
+                tiles[-1] = (m0, m1, q0, c1)
+                continue
+        tiles.append((r0, r1, c0, c1))
+    return [((a, b), (c, d)) for a, b, c, d in tiles]
+
+
 def cells_to_level_span(first: int, last: int, level_px: int) -> tuple[int, int]:
     """Level pixels [start, stop) that P-Net needs for cells first..last with exactly the full map's values.
 
@@ -374,7 +466,15 @@ def _box_integrals(
     """
     extra = (1,) * (integral.ndim - 2)  # a channel axis for colour images
     c_lo, c_hi = int(ix[0]), int(ix[-1]) + 2
-    upper = integral[iy, c_lo:c_hi].astype(np.float64)  # whole rows first (contiguous copies) ...
+    n = ix.size
+    if 10 * 2 * n <= 7 * (c_hi - c_lo):  # a coarse level: only the columns the corners need ...
+        cols = np.concatenate([ix, ix + 1])[None, :]
+        upper = integral[iy[:, None], cols].astype(np.float64)  # the same arithmetic, element by element
+        upper += (integral[(iy + 1)[:, None], cols] - upper) * fy.reshape(-1, 1, *extra)
+        grid = upper[:, :n]
+        grid += (upper[:, n:] - grid) * fx.reshape(1, -1, *extra)
+        return grid[1:, 1:] - grid[:-1, 1:] - grid[1:, :-1] + grid[:-1, :-1]
+    upper = integral[iy, c_lo:c_hi].astype(np.float64)  # ... else whole rows first (contiguous copies) ...
     upper += (integral[iy + 1, c_lo:c_hi] - upper) * fy.reshape(-1, 1, *extra)
     jx = ix - c_lo
     grid = upper[:, jx]  # ... then the columns: (rows + 1) x (cols + 1) corner integrals
@@ -512,20 +612,20 @@ class Cascade:
             hs, ws = math.ceil(height * scale), math.ceil(width * scale)
             if band is None or integral is None:
                 level = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
-                r_first = c_first = 0
+                boxes = self._pnet_boxes(level, scale, 0, 0)
             else:
                 margin = self.band_margin * PNET_CELL_PX / scale
-                r_cells = band_cells(band.row0, band.row1, height, hs, margin)
-                c_cells = band_cells(band.col0, band.col1, width, ws, margin)
-                if r_cells is None or c_cells is None:
+                parts = []
+                for r_cells, c_cells in band_tiles(band, (height, width), (hs, ws), margin):
+                    rows = cells_to_level_span(*r_cells, hs)
+                    cols = cells_to_level_span(*c_cells, ws)
+                    level = area_level(integral, (hs, ws), rows, cols)
+                    parts.append(self._pnet_boxes(level, scale, r_cells[0], c_cells[0]))
+                if not parts:
                     continue
-                rows = cells_to_level_span(*r_cells, hs)
-                cols = cells_to_level_span(*c_cells, ws)
-                level = area_level(integral, (hs, ws), rows, cols)
-                r_first, c_first = r_cells[0], c_cells[0]
-            level = level.reshape(level.shape[0], level.shape[1], -1)
-            prob, reg = self.pnet.run(normalise(level[None]))[:2]
-            boxes = generate_boxes(prob[0, 1], reg[0], scale, self.thresholds[0], r_first, c_first)
+                boxes = np.concatenate(parts, axis=0)
+                if len(parts) > 1:  # the whole map's row-major cell order (NMS breaks score ties by it)
+                    boxes = boxes[np.lexsort((boxes[:, 0], boxes[:, 1]))]
             if boxes.shape[0]:
                 boxes = boxes[nms(boxes[:, :4], boxes[:, 4], 0.5, "Union")]
                 found.append(boxes)
@@ -535,6 +635,12 @@ class Cascade:
         boxes = boxes[nms(boxes[:, :4], boxes[:, 4], 0.7, "Union")]
         calibrated = regress(boxes[:, :4], boxes[:, 5:9], plus_one=False)
         return np.column_stack([fix_boxes(square_boxes(calibrated)), boxes[:, 4]])
+
+    def _pnet_boxes(self, level: np.ndarray, scale: float, r_first: int, c_first: int) -> np.ndarray:
+        """P-Net on (a part of) one pyramid level -> generate_boxes rows in the whole level's cells."""
+        level = level.reshape(level.shape[0], level.shape[1], -1)
+        prob, reg = self.pnet.run(normalise(level[None]))[:2]
+        return generate_boxes(prob[0, 1], reg[0], scale, self.thresholds[0], r_first, c_first)
 
     def stage2(self, image: np.ndarray, boxes: np.ndarray, integral: np.ndarray | None = None) -> np.ndarray:
         """R-Net on one batch of 24 x 24 crops -> regressed, squared boxes (N x 5, 1-based, not yet fixed)."""
@@ -607,6 +713,7 @@ class Cascade:
                     row1=local.row1 + y1,
                     col0=local.col0 + x1,
                     col1=local.col1 + x1,
+                    blocks=None if local.blocks is None else local.blocks + np.array([x1, x1, y1, y1]),
                 )
         return self._detect(image, band)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from station.measure.band import BandSettings, find_stripe_band, noise_floor
+from station.measure.band import BLOCK_PX, BandSettings, StripeBand, find_stripe_band, noise_floor
 
 H, W = 256, 320
 
@@ -118,3 +118,40 @@ def test_odd_width_and_bad_input() -> None:
     assert band is not None and band.col1 == 316
     with pytest.raises(ValueError):
         find_stripe_band(np.zeros((10, 10, 3), np.uint8))
+
+
+def _blocks_agree_with_the_span(band: StripeBand) -> np.ndarray:
+    blocks = band.blocks
+    assert blocks is not None and blocks.shape[1] == 4
+    assert blocks[:, 0].min() == band.col0 and blocks[:, 1].max() == band.col1
+    assert blocks[:, 2].min() == band.row0 and blocks[:, 3].max() == band.row1
+    assert np.all(blocks[:, 1] - blocks[:, 0] < BLOCK_PX) and np.all(blocks[1:, 0] > blocks[:-1, 1])
+    assert np.all(blocks[:, 2] <= blocks[:, 3])
+    return blocks
+
+
+def test_blocks_follow_a_tilted_stripe_column_by_column() -> None:
+    img = _background(10)
+    centre = 60.0 + 0.25 * np.arange(W, dtype=float)
+    _draw_stripe(img, centre)
+    band = find_stripe_band(_u8(img))
+    assert band is not None
+    blocks = _blocks_agree_with_the_span(band)
+    assert blocks.shape[0] == W // BLOCK_PX
+    for c0, c1, r0, r1 in blocks:  # each block spans only its own piece of the line (4 rows + blur)
+        assert centre[c0] - 5 <= r0 and r1 <= centre[c1] + 5
+        assert r1 - r0 <= 12
+
+
+def test_blocks_of_a_broken_stripe_skip_the_gaps() -> None:
+    img = _background(11)
+    centre = np.full(W, np.nan)
+    centre[20:100] = 50.0
+    centre[240:300] = 170.0
+    _draw_stripe(img, centre)
+    band = find_stripe_band(_u8(img))
+    assert band is not None
+    blocks = _blocks_agree_with_the_span(band)
+    assert not np.any((blocks[:, 0] >= 112) & (blocks[:, 1] <= 224))  # nothing lit in the gap
+    left, right = blocks[blocks[:, 0] < 112], blocks[blocks[:, 0] >= 224]
+    assert np.all(np.abs(left[:, 2:] - 50) <= 5) and np.all(np.abs(right[:, 2:] - 170) <= 5)

@@ -16,11 +16,12 @@ import pytest
 
 from simulators.optics import render_random_section
 from station.measure import mtcnn
-from station.measure.band import StripeBand
+from station.measure.band import StripeBand, find_stripe_band
 from station.measure.mtcnn import (
     Cascade,
     area_level,
     band_cells,
+    band_tiles,
     cells_to_level_span,
     crop_patches,
     default_model_dir,
@@ -47,7 +48,7 @@ def _stripe_image(height: int = 240, width: int = 300, seed: int = 0) -> np.ndar
 def test_area_level_matches_opencv_inter_area_and_its_cut_is_the_cut_of_the_whole() -> None:
     image = _stripe_image()
     integral = cv2.integral(image)
-    for scale in pyramid_scales(*image.shape, 12.0, 0.709)[:6]:
+    for scale in pyramid_scales(image.shape[0], image.shape[1], 12.0, 0.709)[:6]:
         hs, ws = math.ceil(image.shape[0] * scale), math.ceil(image.shape[1] * scale)
         want = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA).astype(int)
         whole = area_level(integral, (hs, ws), (0, hs), (0, ws))
@@ -194,3 +195,111 @@ def test_three_channel_models_run_banded_on_grey_and_rgb(tmp_path: Path) -> None
     assert [d.box_px for d in a] == [d.box_px for d in b]
     prepared = cascade.prepare(grey)  # nets that fire everywhere: the band keeps the windows near the stripe
     assert 0 < len(cascade.stage1(prepared)) < len(cascade.stage1(prepared, band=None))
+
+
+# ------------------------------------------------------------------------ per-column tiles of the band
+def _shaped_stripe(kind: str, height: int = 480, width: int = 640, seed: int = 5) -> np.ndarray:
+    """A stripe across the image: tilted (150 rows over the width), curved (an arc) or broken (3 pieces)."""
+    rng = np.random.default_rng(seed)
+    img = rng.normal(10.0, 3.0, (height, width))
+    x = np.arange(width, dtype=float)
+    if kind == "tilted":
+        centre = 160.0 + 150.0 / width * x
+    elif kind == "curved":
+        centre = 300.0 - 160.0 * np.sin(np.pi * x / width)
+    else:
+        centre = np.where(x < 200, 150.0, np.where(x < 420, np.nan, 260.0))
+        centre[(x >= 280) & (x < 330)] = 200.0  # a short middle piece between two gaps
+    rows = np.arange(height)[:, None]
+    line = 200.0 * np.exp(-0.5 * ((rows - centre[None, :]) / 2.0) ** 2)
+    img += np.nan_to_num(line)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def _window_touches(
+    first_px: np.ndarray, step: float, lo: np.ndarray, hi: np.ndarray, m: float
+) -> np.ndarray:
+    """cells x spans: does the cell's 12-px window [2k s, (2k + 12) s) overlap [lo - m, hi + 1 + m)?"""
+    top, bottom = first_px[:, None] * step, (first_px[:, None] + 12) * step
+    return (bottom > lo[None, :] - m) & (top < hi[None, :] + 1 + m)
+
+
+@pytest.mark.parametrize("kind", ["tilted", "curved", "broken"])
+def test_tiles_scan_every_cell_touching_the_stripe_exactly_once(kind: str) -> None:
+    image = _shaped_stripe(kind)
+    height, width = image.shape
+    band = find_stripe_band(image)
+    assert band is not None and band.blocks is not None
+    blocks = band.blocks.astype(float)
+    saved = []
+    for scale in pyramid_scales(height, width, 30.0, 0.709):
+        hs, ws = math.ceil(height * scale), math.ceil(width * scale)
+        margin = 0.5 * 12 / scale
+        n_r, n_c = pnet_map_size(hs), pnet_map_size(ws)
+        count = np.zeros((n_r, n_c), int)
+        for (r0, r1), (c0, c1) in band_tiles(band, (height, width), (hs, ws), margin):
+            count[r0 : r1 + 1, c0 : c1 + 1] += 1
+        assert count.max() <= 1  # no cell twice
+        rows_hit = _window_touches(2.0 * np.arange(n_r), height / hs, blocks[:, 2], blocks[:, 3], margin)
+        cols_hit = _window_touches(2.0 * np.arange(n_c), width / ws, blocks[:, 0], blocks[:, 1], margin)
+        touching = np.einsum("rb,cb->rc", rows_hit.astype(int), cols_hit.astype(int)) > 0
+        assert np.all(count[touching] == 1)  # every cell whose window touches a piece of the stripe
+        r_cells = band_cells(band.row0, band.row1, height, hs, margin)
+        c_cells = band_cells(band.col0, band.col1, width, ws, margin)
+        assert r_cells is not None and c_cells is not None
+        rect = np.zeros_like(count)
+        rect[r_cells[0] : r_cells[1] + 1, c_cells[0] : c_cells[1] + 1] = 1
+        assert np.all(count <= rect)  # never more than the one rectangle
+        saved.append(1.0 - count.sum() / rect.sum())
+        if kind == "broken":  # the gaps' columns keep the rows of the pieces on both sides
+            gap = (2 * np.arange(n_c) * width / ws > 335) & ((2 * np.arange(n_c) + 12) * width / ws < 415)
+            assert np.all(count[:, gap].sum(axis=0) > 0)
+    assert saved[0] > 0.2  # the finest level: a staircase of tiles, not the rectangle
+
+
+def test_tiles_reproduce_the_whole_levels_boxes_in_its_cell_order() -> None:
+    cascade = Cascade(default_model_dir(), stripe_band=True, thresholds=[0.05, 0.7, 0.7])
+    image = _shaped_stripe("curved", seed=6)
+    height, width = image.shape
+    integral = cv2.integral(image)
+    band = find_stripe_band(image)
+    assert band is not None
+    split = 0
+    for scale in pyramid_scales(height, width, 30.0, 0.709)[:5]:
+        hs, ws = math.ceil(height * scale), math.ceil(width * scale)
+        tiles = band_tiles(band, (height, width), (hs, ws), 0.5 * 12 / scale)
+        split += len(tiles) > 1
+        full = area_level(integral, (hs, ws), (0, hs), (0, ws))
+        prob, reg = cascade.pnet.run(mtcnn.normalise(full[None, :, :, None]))[:2]
+        masked = np.zeros_like(prob[0, 1])
+        parts = []
+        for (r0, r1), (c0, c1) in tiles:
+            masked[r0 : r1 + 1, c0 : c1 + 1] = prob[0, 1, r0 : r1 + 1, c0 : c1 + 1]
+            level = area_level(
+                integral, (hs, ws), cells_to_level_span(r0, r1, hs), cells_to_level_span(c0, c1, ws)
+            )
+            parts.append(cascade._pnet_boxes(level, scale, r0, c0))
+        got = np.concatenate(parts)
+        got = got[np.lexsort((got[:, 0], got[:, 1]))]
+        want = mtcnn.generate_boxes(masked, reg[0], scale, 0.05)
+        assert got.shape == want.shape and got.shape[0] > 0
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    assert split >= 1  # the curve was cut into several tiles on the finest level
+
+
+def test_detect_in_the_whole_image_is_detect_and_moves_the_blocks() -> None:
+    cascade = Cascade(stripe_band=True)
+    pair = render_random_section(880004, glue="white", bead_present=True)
+    image = pair.left
+    found = cascade.detect(image)
+    band = cascade.last_band
+    assert band is not None and band.blocks is not None
+    h, w = image.shape
+    assert [d.box_px for d in cascade.detect_in(image, (0, 0, w - 1, h - 1))] == [d.box_px for d in found]
+    x1, y1 = 40, 30
+    cascade.detect_in(image, (x1, y1, w - 1, h - 1))
+    moved = cascade.last_band
+    assert moved is not None and moved.blocks is not None
+    local = find_stripe_band(np.ascontiguousarray(image[y1:, x1:]))
+    assert local is not None and local.blocks is not None
+    np.testing.assert_array_equal(moved.blocks, local.blocks + np.array([x1, x1, y1, y1]))
