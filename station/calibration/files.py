@@ -16,6 +16,7 @@ import yaml
 
 from station.errors import ErrorCode, FileFieldError
 from station.geometry import FloatArray, PinholeCamera, StereoRig, is_rotation
+from station.plain import to_plain
 
 ORTHONORMAL_TOL = 1e-6
 
@@ -107,24 +108,11 @@ def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
-def _plain(value: Any) -> Any:
-    """numpy values -> plain lists and floats, so YAML stays readable and safe_load-able."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    return value
-
-
 def _write_yaml(path: str | Path, doc: dict[str, Any]) -> Path:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(yaml.safe_dump(_plain(doc), sort_keys=False, default_flow_style=None), encoding="utf-8")
+    tmp.write_text(yaml.safe_dump(to_plain(doc), sort_keys=False, default_flow_style=None), encoding="utf-8")
     tmp.replace(p)
     return p
 

@@ -20,9 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from station.errors import InputError
+from station.plain import to_plain
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -107,22 +106,8 @@ def now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
-
-
 def dumps(value: Any) -> str:
-    return json.dumps(_plain(value), allow_nan=False)
+    return json.dumps(to_plain(value, nonfinite_to_none=True), allow_nan=False)
 
 
 @dataclass(frozen=True)
@@ -302,7 +287,7 @@ class Store:
             "t_exposure_s",
             "copied_from",
         ]
-        values = [_plain(row.get(c)) for c in cols]
+        values = [to_plain(row.get(c), nonfinite_to_none=True) for c in cols]
         values[cols.index("bead_expected")] = int(bool(row.get("bead_expected", True)))
         json_cols = {"failures_json": row.get("failures", []), "flags_json": row.get("flags", [])}
         json_cols["data_json"] = row.get("data", {})
