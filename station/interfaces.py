@@ -105,6 +105,10 @@ class Robot(Protocol):
 
     def safety_state(self) -> SafetyState: ...
 
+    def acknowledge_stop(self) -> None:
+        """Unlock a latched protective or emergency stop once its cause is cleared (the arm stays put)."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -119,6 +123,10 @@ class IOBoard(Protocol):
     def status(self) -> BoardStatus: ...
 
     def set_outputs(self, outputs: dict[str, bool]) -> None: ...
+
+    def clear_faults(self, names: set[str] | frozenset[str] | None = None) -> frozenset[str]:
+        """Acknowledge latched faults (all by default); returns those still latched (cause present)."""
+        ...
 
     def close(self) -> None:
         """Switch the laser off, stop the heartbeat and release the port."""

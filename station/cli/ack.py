@@ -16,9 +16,9 @@ def _acknowledge_cell(devices: Any) -> None:
     from station.errors import SafetyStop
 
     robot, board = devices.robot, devices.board
-    if robot.safety_state().is_stopped and hasattr(robot, "acknowledge_stop"):
+    if robot.safety_state().is_stopped:
         robot.acknowledge_stop()
-    if board.status().faults and hasattr(board, "clear_faults"):
+    if board.status().faults:
         board.clear_faults()
     state, status = robot.safety_state(), board.status()
     if state.is_stopped or not status.interlock_closed or status.faults:

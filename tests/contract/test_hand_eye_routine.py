@@ -90,6 +90,9 @@ class FakeRobot:
     def safety_state(self) -> SafetyState:
         return self.state
 
+    def acknowledge_stop(self) -> None:
+        self.state = SafetyState.NORMAL
+
     def close(self) -> None:
         pass
 
@@ -135,6 +138,9 @@ class FakeCell:
 
     def set_outputs(self, outputs: dict[str, bool]) -> None:
         pass
+
+    def clear_faults(self, names: set[str] | frozenset[str] | None = None) -> frozenset[str]:
+        return frozenset()
 
     def close(self) -> None:
         self.laser_on = False

@@ -158,6 +158,9 @@ class FakeRobot:
     def safety_state(self) -> SafetyState:
         return self.state
 
+    def acknowledge_stop(self) -> None:
+        self.state = SafetyState.NORMAL
+
     def close(self) -> None:
         self.closed = True
 
@@ -204,6 +207,11 @@ class FakeBoard:
     def set_outputs(self, outputs: dict[str, bool]) -> None:
         self._check()
         self.outputs.update(outputs)
+
+    def clear_faults(self, names: set[str] | frozenset[str] | None = None) -> frozenset[str]:
+        self._check()
+        self.faults = {f for f in self.faults if names is not None and f not in names}
+        return frozenset(self.faults)
 
     def close(self) -> None:
         self.laser_on = False
