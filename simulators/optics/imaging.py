@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import sys
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -380,8 +382,78 @@ def dn_with_offset(e: F32, scale: float, offset_map: F32) -> NDArray[np.uint8]:
 
 BAND_ROWS = 64
 
+# The default sensor's per-pixel chain (gain, blooming spill, clip, shot + read noise, DN) runs as one
+# compiled pass (``simulators.optics.kernels.noise_dn``, numba) when numba is installed: the same float32
+# operations in the same order and OpenCV's rounding, so the same bytes (the stage ~16 -> ~10 ms CPU per
+# pair, 3 ms of it the uniform draw, which is unchanged). The numpy/OpenCV band code below stays the
+# reference; ``SIM_SENSOR=numpy`` in the environment, or
+# ``set_sensor_backend("numpy")``, selects it.
+_SENSOR_BACKEND: list[str] = []  # [] undecided, else ["numba"] or ["numpy"]
+
+
+def set_sensor_backend(name: Literal["numba", "numpy"]) -> str:
+    """Select how the default sensor turns electrons into DN; returns the previous backend."""
+    previous = sensor_backend()
+    if name == "numba":
+        import simulators.optics.kernels  # noqa: F401  (fails here, not mid-render, without numba)
+    elif name != "numpy":
+        raise ValueError(f"sensor backend must be 'numba' or 'numpy', got {name!r}")
+    _SENSOR_BACKEND[:] = [name]
+    return previous
+
+
+def sensor_backend() -> str:
+    """The backend in use: ``numba`` when installed (and SIM_SENSOR is not ``numpy``), else numpy."""
+    if not _SENSOR_BACKEND:
+        import importlib.util
+
+        ok = (
+            os.environ.get("SIM_SENSOR", "numba") != "numpy" and importlib.util.find_spec("numba") is not None
+        )
+        _SENSOR_BACKEND[:] = ["numba" if ok else "numpy"]
+    return _SENSOR_BACKEND[0]
+
 
 def _noise_and_dn_in_bands(
+    e: F32,
+    full_well_e: float,
+    read_var_e2: np.float32,
+    rng: np.random.Generator,
+    scale: float,
+    offset_map: F32,
+    gain: F32 | None = None,
+    bloom_add: tuple[tuple[slice, slice], F32] | None = None,
+) -> NDArray[np.uint8]:
+    """(Gain, blooming spill,) clip, shot + read noise and DN: the compiled kernel or the numpy reference.
+
+    The noise is drawn for the whole frame first either way (the same generator state afterwards). The
+    kernel leaves ``e`` as it was; the reference works in place on it.
+    """
+    if (_SENSOR_BACKEND[0] if _SENSOR_BACKEND else sensor_backend()) == "numpy":
+        return _noise_and_dn_in_bands_numpy(
+            e, full_well_e, read_var_e2, rng, scale, offset_map, gain, bloom_add
+        )
+    from simulators.optics.kernels import noise_dn
+
+    idx = uniform_u16(rng, e.shape)
+    spill_at = None
+    if bloom_add is not None:
+        (b_rows, b_cols), spill = bloom_add
+        spill_at = (int(b_rows.start), int(b_cols.start), np.ascontiguousarray(spill, np.float32))
+    return noise_dn(
+        np.ascontiguousarray(e, np.float32),
+        None if gain is None else np.ascontiguousarray(gain, np.float32),
+        spill_at,
+        1.6 * full_well_e,
+        float(read_var_e2),
+        idx,
+        _normal_lut(),
+        scale,
+        np.ascontiguousarray(offset_map, np.float32),
+    )
+
+
+def _noise_and_dn_in_bands_numpy(
     e: F32,
     full_well_e: float,
     read_var_e2: np.float32,

@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from station.geometry import FloatArray
@@ -565,6 +566,117 @@ def shadow_blocked(
     return _SHADOW_BLOCKED(o, d, t_exit, margin, speed_xy, frac, *tables, hmax)
 
 
+# --------------------------------------------------------------------------------- sensor noise and DN
+# ``imaging._noise_and_dn_in_bands`` (the numpy/OpenCV reference) makes ~10 passes over each band; this
+# does the same float32 operations per pixel, in the same order, in one pass. OpenCV's float32
+# ``addWeighted(e, alpha, off, 1, 0)`` computes ``fma(e, float32(alpha), fma(off, 1, 0))`` = one fused
+# multiply-add (its SIMD loop and its scalar tail alike), then ``saturate_cast<uchar>``: cvRound (round
+# half to even) and clamp to [0, 255]; so does this (the tests compare the two bit for bit).
+
+
+@intrinsic
+def _fma_f32_intrinsic(typingctx: object, a: types.Type, b: types.Type, c: types.Type) -> object:
+    """``a * b + c`` rounded once (LLVM's ``llvm.fma.f32``): numba has no fused multiply-add otherwise."""
+    sig = types.float32(types.float32, types.float32, types.float32)
+
+    def codegen(context: object, builder: Any, signature: object, args: list[Any]) -> Any:  # llvmlite IR
+        return builder.fma(args[0], args[1], args[2])
+
+    return sig, codegen
+
+
+_fma_f32 = cast(Callable[[np.float32, np.float32, np.float32], np.float32], _fma_f32_intrinsic)
+
+
+@njit(cache=True, error_model="numpy")
+def _noise_dn(
+    e: NDArray[np.float32],
+    gain: NDArray[np.float32],
+    has_gain: bool,
+    spill: NDArray[np.float32],
+    bloom_r0: int,
+    bloom_c0: int,
+    cap_e: np.float32,
+    read_var_e2: np.float32,
+    idx: NDArray[np.uint16],
+    lut: NDArray[np.float32],
+    scale: np.float32,
+    offset: NDArray[np.float32],
+) -> NDArray[np.uint8]:
+    """Per pixel: (x gain, + spill,) min(cap), + sqrt(max(x, 0) + read var) * lut[idx], DN = x * scale +
+    offset rounded half to even and saturated; ``e`` is not modified. ``spill`` (0 x 0 for none) is added
+    at (bloom_r0, bloom_c0)."""
+    h, w = e.shape
+    out = np.empty((h, w), np.uint8)
+    sh, sw = spill.shape
+    c_lo, c_hi = max(bloom_c0, 0), min(bloom_c0 + sw, w)
+    row = np.empty(w, np.float32)  # one row after gain and spill, in L1
+    noise = np.empty(w, np.float32)  # the row's normal deviates
+    zero = np.float32(0.0)
+    top = np.float32(255.0)
+    for r in range(h):
+        if has_gain:
+            for c in range(w):
+                row[c] = e[r, c] * gain[r, c]
+        else:
+            for c in range(w):
+                row[c] = e[r, c]
+        sr = r - bloom_r0
+        if 0 <= sr < sh:
+            for c in range(c_lo, c_hi):
+                row[c] = row[c] + spill[sr, c - bloom_c0]
+        for c in range(w):
+            noise[c] = lut[idx[r, c]]  # a gather: kept apart so the loops around it vectorise
+        for c in range(w):
+            x = row[c]
+            x = cap_e if x > cap_e else x
+            m = x if x > zero else zero
+            sd = np.float32(math.sqrt(m + read_var_e2))
+            x = x + sd * noise[c]
+            v = np.float32(np.rint(_fma_f32(x, scale, offset[r, c])))
+            v = v if v > zero else zero
+            v = top if v > top else v
+            out[r, c] = np.uint8(v)
+    return out
+
+
+_NOISE_DN = cast(Callable[..., NDArray[np.uint8]], _noise_dn)
+
+
+def noise_dn(
+    e: NDArray[np.float32],
+    gain: NDArray[np.float32] | None,
+    bloom_add: tuple[int, int, NDArray[np.float32]] | None,
+    cap_e: float,
+    read_var_e2: float,
+    idx: NDArray[np.uint16],
+    lut: NDArray[np.float32],
+    scale: float,
+    offset: NDArray[np.float32],
+) -> NDArray[np.uint8]:
+    """The sensor's gain, blooming spill, clip, shot + read noise and 8-bit DN in one pass (``_noise_dn``).
+
+    All arrays C-contiguous float32 (``idx`` uint16) of ``e``'s shape; ``bloom_add`` is (row, column,
+    spill) of the spill's top-left corner. Scalars are rounded to float32 here, as OpenCV does.
+    """
+    g = gain if gain is not None else np.empty((1, 1), np.float32)
+    r0, c0, spill = bloom_add if bloom_add is not None else (0, 0, np.empty((0, 0), np.float32))
+    return _NOISE_DN(
+        e,
+        g,
+        gain is not None,
+        spill,
+        r0,
+        c0,
+        np.float32(cap_e),
+        np.float32(read_var_e2),
+        idx,
+        lut,
+        np.float32(scale),
+        offset,
+    )
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) every entry point now, on tiny inputs of the real types.
 
@@ -588,3 +700,5 @@ def warm_up() -> None:
         o, d, np.zeros(1), t, np.zeros(1), np.zeros(1), np.linspace(0.0, 1.0, 3), 2, True, 600, tables, 1.0
     )
     shadow_blocked(o, d, t, np.zeros(1), np.zeros(1), np.linspace(0.0, 1.0, 3), tables, 1.0)
+    one = np.ones((1, 1), np.float32)
+    noise_dn(one, one, (0, 0, one), 2.0, 1.0, np.zeros((1, 1), np.uint16), np.zeros(4, np.float32), 1.0, one)

@@ -10,14 +10,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from typing import Any, Literal
 
+import cv2
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from simulators import world as world_mod
-from simulators.optics import render_pair_at, render_random_section
+from simulators.optics import imaging, kernels, render_pair_at, render_random_section
 from simulators.optics.dataset import random_section_scene
+from simulators.optics.imaging import F32
 from simulators.optics.scene import hit_part, occluded
 from simulators.world import (
     DEFECT_KINDS,
@@ -264,3 +268,141 @@ def test_interpolation_node_search_is_searchsorted() -> None:
         delta = (hi - lo) / (num - 1)
         got = np.array([_node_below(nodes, lo, delta, float(v)) for v in s])
         np.testing.assert_array_equal(got, want)
+
+
+# ------------------------------------------------------------------------------ sensor noise and DN kernel
+# ``imaging._noise_and_dn_in_bands_numpy`` (numpy + OpenCV, in bands) is the reference; the compiled pass
+# must give the same bytes and leave the random generator in the same state.
+
+
+@pytest.fixture
+def restore_sensor_backend() -> Iterator[None]:
+    previous = imaging.sensor_backend()
+    try:
+        yield
+    finally:
+        imaging.set_sensor_backend("numba" if previous == "numba" else "numpy")
+
+
+FULL_WELL_E = 10500.0
+DN_SCALE = (255.0 - 16.0) / FULL_WELL_E
+
+
+def _sensor_inputs(
+    shape: tuple[int, int], seed: int, bloom: str | None
+) -> tuple[F32, F32, F32, tuple[tuple[slice, slice], F32] | None]:
+    """Electrons with negative values, a saturated block beyond the clip and values at DN half-steps, a
+    gain map, an offset map and (``bloom``: where) a blooming spill box clipped to the image."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    e = rng.normal(3000.0, 5000.0, shape).astype(np.float32)  # about 27 % negative
+    e[: max(h // 4, 1), : max(w // 3, 1)] = np.float32(3.0 * FULL_WELL_E)  # beyond 1.6 x full well
+    e[-1, :] = ((np.arange(w) % 40 - 5 + 0.5) / DN_SCALE).astype(np.float32)  # DN half-steps
+    gain = rng.uniform(0.7, 1.3, shape).astype(np.float32)
+    offset = rng.normal(16.0, 2.0, shape).astype(np.float32)
+    if bloom is None:
+        return e, gain, offset, None
+    bh, bw = max(h // 3, 1), max(w // 4, 1)
+    r0, c0 = {"top_left": (0, 0), "middle": (h // 3, w // 3), "bottom_right": (h - bh, w - bw)}[bloom]
+    spill = rng.uniform(0.0, 4.0 * FULL_WELL_E, (bh, bw)).astype(np.float32)
+    return e, gain, offset, ((slice(r0, r0 + bh), slice(c0, c0 + bw)), spill)
+
+
+def _sensor_both(
+    shape: tuple[int, int], seed: int, bloom: str | None, with_gain: bool
+) -> tuple[tuple[NDArray[np.uint8], Mapping[str, Any]], tuple[NDArray[np.uint8], Mapping[str, Any]]]:
+    """(DN, generator state after) from the numpy reference, then from the kernel."""
+    e, gain, offset, bloom_add = _sensor_inputs(shape, seed, bloom)
+    results = []
+    backend: Literal["numpy", "numba"]
+    for backend in ("numpy", "numba"):
+        imaging.set_sensor_backend(backend)
+        rng = np.random.default_rng(seed + 1)
+        dn = imaging._noise_and_dn_in_bands(
+            e.copy(),
+            FULL_WELL_E,
+            np.float32(12.0**2),
+            rng,
+            DN_SCALE,
+            offset,
+            gain if with_gain else None,
+            bloom_add,
+        )
+        results.append((dn, rng.bit_generator.state))
+    return results[0], results[1]
+
+
+@pytest.mark.parametrize("shape", [(5, 7), (1, 97), (67, 131), (130, 257), (193, 1283)])
+@pytest.mark.parametrize("bloom", [None, "top_left", "middle", "bottom_right"])
+@pytest.mark.parametrize("with_gain", [True, False])
+def test_sensor_kernel_equals_the_numpy_reference(
+    shape: tuple[int, int], bloom: str | None, with_gain: bool, restore_sensor_backend: None
+) -> None:
+    (ref, ref_state), (got, got_state) = _sensor_both(shape, sum(shape) + len(bloom or ""), bloom, with_gain)
+    assert ref.dtype == got.dtype == np.uint8 and ref.shape == got.shape == shape
+    np.testing.assert_array_equal(got, ref)
+    assert got_state == ref_state
+    if shape[0] * shape[1] > 1000:  # both clips and the mid-range exercised
+        assert ref.min() == 0 and ref.max() == 255 and 0 < float(np.mean(ref == 255)) < 0.9
+
+
+def test_sensor_kernel_rounds_half_to_even_and_saturates() -> None:
+    """With zero noise, DN = round_half_even(e * scale + offset) clamped to [0, 255], as OpenCV's cvRound."""
+    e = np.array([[0.5, 1.5, 2.5, 3.5, -3.0, -0.5, 254.5, 255.5, 300.0, 1e6]], np.float32)
+    offset = np.zeros_like(e)
+    idx = np.zeros(e.shape, np.uint16)
+    lut = np.zeros(4, np.float32)
+    got = kernels.noise_dn(e, None, None, 1e9, 0.0, idx, lut, 1.0, offset)
+    np.testing.assert_array_equal(got, [[0, 2, 2, 4, 0, 0, 254, 255, 255, 255]])
+
+
+def test_sensor_kernel_dn_step_is_opencvs_fused_add_weighted() -> None:
+    """Near DN half-steps, where one rounding (fused multiply-add) and two differ: the kernel's DN equals
+    ``cv2.addWeighted(..., dtype=CV_8U)`` everywhere (SIMD body and scalar tail: odd length)."""
+    rng = np.random.default_rng(21)
+    n = 20_001
+    offset = rng.uniform(0.0, 20.0, (1, n)).astype(np.float32)
+    half_steps = rng.integers(0, 250, n) + 0.5 - offset[0].astype(np.float64)
+    e = (half_steps / DN_SCALE + rng.normal(0.0, 1e-3, n)).astype(np.float32).reshape(1, n)
+    two_step = np.clip(np.rint(e * np.float32(DN_SCALE) + offset), 0, 255).astype(np.uint8)
+    want = np.asarray(cv2.addWeighted(e, DN_SCALE, offset, 1.0, 0.0, dtype=cv2.CV_8U), np.uint8)
+    assert int(np.count_nonzero(two_step != want)) > 100  # the inputs do tell one rounding from two
+    lut = np.zeros(4, np.float32)  # no noise: the kernel's DN step alone
+    got = kernels.noise_dn(e, None, None, 1e9, 0.0, np.zeros(e.shape, np.uint16), lut, DN_SCALE, offset)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_rendered_pair_is_bit_identical_with_the_sensor_kernel(restore_sensor_backend: None) -> None:
+    """A white-glue pair (saturated stripe, blooming) and a cell view: same bytes and same draws."""
+    pairs = []
+    backend: Literal["numpy", "numba"]
+    for backend in ("numpy", "numba"):
+        imaging.set_sensor_backend(backend)
+        pairs.append(render_random_section(1003, glue="white", bead_present=True))
+    ref, got = pairs
+    assert int(ref.left.max()) == 255  # the stripe saturates
+    np.testing.assert_array_equal(got.left, ref.left)
+    np.testing.assert_array_equal(got.right, ref.right)
+    assert got.truth == ref.truth
+
+    world, cam2base, rig = random_section_scene(1004)[:3]
+    outs = []
+    for backend in ("numpy", "numba"):
+        imaging.set_sensor_backend(backend)
+        rng = np.random.default_rng(8)
+        pair = render_pair_at(world, cam2base, rig, rng)
+        outs.append((pair.left, pair.right, rng.bit_generator.state))
+    np.testing.assert_array_equal(outs[1][0], outs[0][0])
+    np.testing.assert_array_equal(outs[1][1], outs[0][1])
+    assert outs[1][2] == outs[0][2]
+
+
+def test_sensor_backend_selection(monkeypatch: pytest.MonkeyPatch, restore_sensor_backend: None) -> None:
+    with pytest.raises(ValueError, match="backend"):
+        imaging.set_sensor_backend("fortran")  # type: ignore[arg-type]
+    monkeypatch.setattr(imaging, "_SENSOR_BACKEND", [])
+    monkeypatch.setenv("SIM_SENSOR", "numpy")
+    assert imaging.sensor_backend() == "numpy"
+    monkeypatch.setattr(imaging, "_SENSOR_BACKEND", [])
+    monkeypatch.delenv("SIM_SENSOR")
+    assert imaging.sensor_backend() == "numba"
