@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from simulators.backend import BackendName, BackendSwitch
 from station.geometry import FloatArray
 
 GLUE_KINDS = ("white", "blue", "black")
@@ -794,37 +795,24 @@ class Part:
 # arrays of the ray marches. The numpy code above stays the reference (and the fallback without numba);
 # ``SIM_HEIGHT_FIELD=numpy`` in the environment, or ``set_height_field_backend("numpy")``, selects it.
 _MODE_SURFACE, _MODE_GLUE, _MODE_GLUE_INTERP, _MODE_MARGIN = 0, 1, 2, 3
-_BACKEND: list[str] = []  # [] undecided, else ["numba"] or ["numpy"]
+_HEIGHT_FIELD_BACKEND = BackendSwitch("SIM_HEIGHT_FIELD", "height-field")
 _PACKED: dict[int, tuple[Part, tuple[FloatArray, ...]]] = {}
 _PACKED_MAX = 64
 _KERNEL: list[Callable[..., FloatArray]] = []  # the compiled entry point, imported on first use
 
 
-def set_height_field_backend(name: Literal["numba", "numpy"]) -> str:
+def set_height_field_backend(name: BackendName) -> str:
     """Select how parts evaluate their height field; returns the previous backend. ``numba`` needs numba."""
-    previous = height_field_backend()
-    if name == "numba":
-        import simulators.optics.kernels  # noqa: F401  (fails here, not mid-render, without numba)
-    elif name != "numpy":
-        raise ValueError(f"height-field backend must be 'numba' or 'numpy', got {name!r}")
-    _BACKEND[:] = [name]
-    return previous
+    return _HEIGHT_FIELD_BACKEND.set(name)
 
 
 def height_field_backend() -> str:
     """The backend in use: ``numba`` when installed (and SIM_HEIGHT_FIELD is not ``numpy``), else numpy."""
-    if not _BACKEND:
-        import importlib.util
-        import os
-
-        want = os.environ.get("SIM_HEIGHT_FIELD", "numba")
-        ok = want != "numpy" and importlib.util.find_spec("numba") is not None
-        _BACKEND[:] = ["numba" if ok else "numpy"]
-    return _BACKEND[0]
+    return _HEIGHT_FIELD_BACKEND.get()
 
 
 def _use_kernel() -> bool:
-    return (_BACKEND[0] if _BACKEND else height_field_backend()) == "numba"
+    return _HEIGHT_FIELD_BACKEND.get() == "numba"
 
 
 def packed_height_field(part: Part) -> tuple[FloatArray, ...]:

@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import sys
-from typing import Literal
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from simulators.backend import BackendName, BackendSwitch
 from simulators.optics.effects import Effects
 from simulators.optics.rig import CameraSpec
 from station.geometry import FloatArray, PinholeCamera
@@ -388,30 +387,17 @@ BAND_ROWS = 64
 # pair, 3 ms of it the uniform draw, which is unchanged). The numpy/OpenCV band code below stays the
 # reference; ``SIM_SENSOR=numpy`` in the environment, or
 # ``set_sensor_backend("numpy")``, selects it.
-_SENSOR_BACKEND: list[str] = []  # [] undecided, else ["numba"] or ["numpy"]
+_SENSOR_BACKEND = BackendSwitch("SIM_SENSOR", "sensor")
 
 
-def set_sensor_backend(name: Literal["numba", "numpy"]) -> str:
+def set_sensor_backend(name: BackendName) -> str:
     """Select how the default sensor turns electrons into DN; returns the previous backend."""
-    previous = sensor_backend()
-    if name == "numba":
-        import simulators.optics.kernels  # noqa: F401  (fails here, not mid-render, without numba)
-    elif name != "numpy":
-        raise ValueError(f"sensor backend must be 'numba' or 'numpy', got {name!r}")
-    _SENSOR_BACKEND[:] = [name]
-    return previous
+    return _SENSOR_BACKEND.set(name)
 
 
 def sensor_backend() -> str:
     """The backend in use: ``numba`` when installed (and SIM_SENSOR is not ``numpy``), else numpy."""
-    if not _SENSOR_BACKEND:
-        import importlib.util
-
-        ok = (
-            os.environ.get("SIM_SENSOR", "numba") != "numpy" and importlib.util.find_spec("numba") is not None
-        )
-        _SENSOR_BACKEND[:] = ["numba" if ok else "numpy"]
-    return _SENSOR_BACKEND[0]
+    return _SENSOR_BACKEND.get()
 
 
 def _noise_and_dn_in_bands(
@@ -429,7 +415,7 @@ def _noise_and_dn_in_bands(
     The noise is drawn for the whole frame first either way (the same generator state afterwards). The
     kernel leaves ``e`` as it was; the reference works in place on it.
     """
-    if (_SENSOR_BACKEND[0] if _SENSOR_BACKEND else sensor_backend()) == "numpy":
+    if _SENSOR_BACKEND.get() == "numpy":
         return _noise_and_dn_in_bands_numpy(
             e, full_well_e, read_var_e2, rng, scale, offset_map, gain, bloom_add
         )

@@ -19,6 +19,7 @@ import pytest
 from numpy.typing import NDArray
 
 from simulators import world as world_mod
+from simulators.backend import BackendSwitch
 from simulators.optics import imaging, kernels, render_pair_at, render_random_section
 from simulators.optics.dataset import random_section_scene
 from simulators.optics.imaging import F32
@@ -245,10 +246,10 @@ def test_rendered_pair_is_the_same_with_the_kernel(restore_backend: None) -> Non
 def test_backend_selection(monkeypatch: pytest.MonkeyPatch, restore_backend: None) -> None:
     with pytest.raises(ValueError, match="backend"):
         set_height_field_backend("fortran")  # type: ignore[arg-type]
-    monkeypatch.setattr(world_mod, "_BACKEND", [])
+    monkeypatch.setattr(world_mod, "_HEIGHT_FIELD_BACKEND", BackendSwitch("SIM_HEIGHT_FIELD", "height-field"))
     monkeypatch.setenv("SIM_HEIGHT_FIELD", "numpy")
     assert height_field_backend() == "numpy"
-    monkeypatch.setattr(world_mod, "_BACKEND", [])
+    monkeypatch.setattr(world_mod, "_HEIGHT_FIELD_BACKEND", BackendSwitch("SIM_HEIGHT_FIELD", "height-field"))
     monkeypatch.delenv("SIM_HEIGHT_FIELD")
     assert height_field_backend() == "numba"
 
@@ -400,9 +401,9 @@ def test_rendered_pair_is_bit_identical_with_the_sensor_kernel(restore_sensor_ba
 def test_sensor_backend_selection(monkeypatch: pytest.MonkeyPatch, restore_sensor_backend: None) -> None:
     with pytest.raises(ValueError, match="backend"):
         imaging.set_sensor_backend("fortran")  # type: ignore[arg-type]
-    monkeypatch.setattr(imaging, "_SENSOR_BACKEND", [])
+    monkeypatch.setattr(imaging, "_SENSOR_BACKEND", BackendSwitch("SIM_SENSOR", "sensor"))
     monkeypatch.setenv("SIM_SENSOR", "numpy")
     assert imaging.sensor_backend() == "numpy"
-    monkeypatch.setattr(imaging, "_SENSOR_BACKEND", [])
+    monkeypatch.setattr(imaging, "_SENSOR_BACKEND", BackendSwitch("SIM_SENSOR", "sensor"))
     monkeypatch.delenv("SIM_SENSOR")
     assert imaging.sensor_backend() == "numba"
