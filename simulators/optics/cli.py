@@ -94,19 +94,25 @@ def _write_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def time_renders(count: int, seed: int) -> tuple[list[float], list[float]]:
+    """Wall and CPU seconds of ``count`` random sections (seeds seed+1...), after one warm-up render."""
+    from simulators.optics.dataset import render_random_section
+
+    render_random_section(seed)  # warm the caches (rays, fixed-pattern noise)
+    wall, cpu = [], []
+    for i in range(count):
+        t0, c0 = time.perf_counter(), time.process_time()
+        render_random_section(seed + 1 + i)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return wall, cpu
+
+
 def _bench(args: argparse.Namespace) -> int:
     import cv2
 
-    from simulators.optics.dataset import render_random_section
-
     cv2.setNumThreads(args.threads)  # one core by default (also set OMP_NUM_THREADS=1 for numpy)
-    render_random_section(args.seed)  # warm the caches (rays, fixed-pattern noise)
-    wall, cpu = [], []
-    for i in range(args.count):
-        t0, c0 = time.perf_counter(), time.process_time()
-        render_random_section(args.seed + 1 + i)
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+    wall, cpu = time_renders(args.count, args.seed)
     wall.sort()
     cpu.sort()
     doc = {

@@ -69,16 +69,10 @@ def _one_core() -> None:
 # ---------------------------------------------------------------------------------------------- renderer
 def bench_render(count: int, seed: int) -> dict[str, Any]:
     """Milliseconds per rendered stereo pair with every optical effect (random sections, mixed glue)."""
-    from simulators.optics import render_random_section
+    from simulators.optics.cli import time_renders
 
     _one_core()
-    render_random_section(seed)  # warm caches (rays, fixed-pattern noise)
-    wall, cpu = [], []
-    for i in range(count):
-        t0, c0 = time.perf_counter(), time.process_time()
-        render_random_section(seed + 1 + i)
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+    wall, cpu = time_renders(count, seed)
     return {
         "bench": "render",
         "machine": machine(),
