@@ -7,6 +7,7 @@ frame-independent. Where the stripe runs continuously from substrate onto bead, 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,11 +43,13 @@ def bead_width_mm(keypoints_mm: ArrayLike) -> float:
 def bead_height_mm(keypoints_mm: ArrayLike) -> float:
     """Height = distance from A to the line through D and E (the base line on the substrate)."""
     kp = _keypoints(keypoints_mm)
-    base = kp[E] - kp[D]
-    length = float(np.linalg.norm(base))
+    b0, b1, b2 = (kp[E] - kp[D]).tolist()
+    length = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
     if length == 0.0:
         raise ValueError("D and E coincide: the base line of the bead is undefined")
-    return float(np.linalg.norm(np.cross(kp[A] - kp[D], base)) / length)
+    a0, a1, a2 = (kp[A] - kp[D]).tolist()
+    c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0  # (A - D) x (E - D)
+    return math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) / length
 
 
 def bead_centre_mm(keypoints_mm: ArrayLike) -> FloatArray:
@@ -84,14 +87,16 @@ def cross_section_area_mm2(keypoints_mm: ArrayLike, profile_mm: ArrayLike) -> fl
     if prof.shape[1] == 2:
         prof = np.column_stack([prof, np.zeros(len(prof))])
     origin, u, v = section_axes(kp)
-    i_d = int(np.argmin(np.linalg.norm(prof - kp[D], axis=1)))
-    i_e = int(np.argmin(np.linalg.norm(prof - kp[E], axis=1)))
+    to_d, to_e = prof - kp[D], prof - kp[E]
+    i_d = int(np.argmin(np.einsum("ij,ij->i", to_d, to_d)))  # nearest by squared distance: the same point
+    i_e = int(np.argmin(np.einsum("ij,ij->i", to_e, to_e)))
     inner = prof[i_d + 1 : i_e] if i_d <= i_e else prof[i_e + 1 : i_d][::-1]
     poly = np.vstack([kp[D], inner, kp[E]]) - origin
     x, y = poly @ u, poly @ v
     # Shoelace over the closed polygon D -> profile -> E -> D; traversal D->E above the line is clockwise
     # in (u, v), hence the minus sign.
-    return float(-0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    twice = float(x[:-1] @ y[1:] - x[1:] @ y[:-1]) + float(x[-1] * y[0] - x[0] * y[-1])
+    return -0.5 * twice
 
 
 @dataclass(frozen=True)

@@ -35,8 +35,11 @@ from station.measure.stripe import (
     StripeCurve,
     extract_centres,
     ideal_rig,
+    median_f64,
+    project_px,
     stripe_axis,
     triangulate_stripes,
+    undistort_px,
 )
 from station.measure.toes import Section, ToeSettings, safe_analyse_section
 
@@ -274,6 +277,7 @@ class BeadMeasurer:
         self.rig: StereoRig = calibration.rig
         self.detector = detector
         self.settings = settings or PipelineSettings()
+        self._convergence_cache_mm: float | None = None
 
     def measure(self, left_image: Any, right_image: Any) -> SectionResult:
         cfg = self.settings
@@ -403,7 +407,7 @@ class BeadMeasurer:
         flags += section.flags
         flags += self._coverage_flags(cloud)
         kp_mm = section.keypoints_mm
-        pix_l, pix_r = self.rig.project(kp_mm)
+        pix_l, pix_r = project_px(self.rig, kp_mm)
         quality = self._quality(section, cloud, curve_l, curve_r)
         return self._finish(result, kp_mm, pix_l, pix_r, section, flags, score, clock, quality)
 
@@ -446,12 +450,15 @@ class BeadMeasurer:
         src, dst = rig.camera(from_side), rig.camera("right" if from_side == "left" else "left")
         x1, y1, x2, y2 = (float(v) for v in box_px)
         corners = np.array([[x1, y1], [x2, y1], [x1, y2], [x2, y2], [(x1 + x2) / 2, (y1 + y2) / 2]])
-        rays = src.rays(corners)  # unit rays in the source camera frame
+        und = undistort_px(src, corners)
+        k = src.K
+        yn = (und[:, 1] - k[1, 2]) / k[1, 1]
+        rays = np.column_stack([(und[:, 0] - k[0, 2] - k[0, 1] * yn) / k[0, 0], yn, np.ones(len(und))])
         depth = self._convergence_mm()
-        pts = np.concatenate([rays * (f * depth / rays[:, 2:3]) for f in (0.85, 1.0, 1.2)])
+        pts = np.concatenate([rays * (f * depth) for f in (0.85, 1.0, 1.2)])  # rays with z = 1
         if from_side == "right":  # source frame is the right camera: back to the left camera frame
             pts = (pts - rig.T) @ rig.R
-        pl, pr = rig.project(pts)
+        pl, pr = project_px(rig, pts)
         proj = pr if from_side == "left" else pl
         proj = proj[np.all(np.isfinite(proj), axis=1)]
         if len(proj) == 0:
@@ -462,7 +469,14 @@ class BeadMeasurer:
         return (bx1, by1, bx2, by2) if bx2 > bx1 + 4 and by2 > by1 + 4 else None
 
     def _convergence_mm(self) -> float:
-        """Depth (left camera z) where the two optical axes pass closest: the rig's working distance."""
+        """Depth (left camera z) where the two optical axes pass closest: the rig's working distance
+        (computed once per measurer: it is the rig's)."""
+        cached = self._convergence_cache_mm
+        if cached is None:
+            cached = self._convergence_cache_mm = self._axes_closest_mm()
+        return cached
+
+    def _axes_closest_mm(self) -> float:
         rig = self.rig
         c_r = -rig.R.T @ rig.T  # right camera centre in the left frame
         a, b = np.array([0.0, 0.0, 1.0]), rig.R.T @ np.array([0.0, 0.0, 1.0])
@@ -477,7 +491,7 @@ class BeadMeasurer:
     def _blur_mm(self, cloud: StripeCloud, curve_l: StripeCurve, curve_r: StripeCurve) -> float:
         """The image blur (stripe sigma and the ridge detector's smoothing) as a length in the section."""
         sigma_px = float(np.sqrt(2.0) * max(curve_l.sigma_px, curve_r.sigma_px))
-        depth_mm = float(np.median(cloud.points_mm[:, 2]))
+        depth_mm = median_f64(cloud.points_mm[:, 2])
         focal_px = float(0.5 * (self.rig.left.K[0, 0] + self.rig.left.K[1, 1]))
         return sigma_px * depth_mm / focal_px
 

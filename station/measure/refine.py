@@ -27,6 +27,7 @@ calibration's reprojection error, with a floor) or after ``max_iterations`` roun
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +35,7 @@ from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from station.geometry import FloatArray, PinholeCamera, StereoRig
-from station.measure.stripe import block_centroids_px
+from station.measure.stripe import BlockCentroids, ideal_rig, undistort_px
 
 FORMULATIONS = ("weighted", "minimax", "lexicographic")
 
@@ -169,7 +170,7 @@ def _minimax(problem: PointProblem, settings: RefineSettings, sigma_epipolar_px:
     return np.clip(k, problem.lo, problem.hi)
 
 
-def _weighted_batch(
+def _weighted_system(
     k0: FloatArray,
     lines: FloatArray,
     cents: FloatArray,
@@ -177,8 +178,8 @@ def _weighted_batch(
     across: FloatArray,
     cfg: RefineSettings,
     sigma_epipolar_px: float,
-) -> FloatArray:
-    """The ``weighted`` solution of every point at once, ignoring the box (checked by the caller)."""
+) -> tuple[FloatArray, FloatArray]:
+    """The ``weighted`` normal equations Q K = b of every point (n x 2 x 2, n x 2)."""
     w1 = 1.0 / cfg.sigma_cnn_px**2
     w2 = 1.0 / sigma_epipolar_px**2
     w3 = np.where(has, 1.0 / cfg.sigma_centroid_px**2, 0.0)
@@ -190,7 +191,44 @@ def _weighted_batch(
     )
     kc = np.where(has[:, None], cents, k0)
     b = w1 * k0 - w2 * c[:, None] * n + (w3 * (kc @ across))[:, None] * across[None, :]
+    return q, b
+
+
+def _weighted_batch(
+    k0: FloatArray,
+    lines: FloatArray,
+    cents: FloatArray,
+    has: NDArray[np.bool_],
+    across: FloatArray,
+    cfg: RefineSettings,
+    sigma_epipolar_px: float,
+) -> FloatArray:
+    """The ``weighted`` solution of every point at once, ignoring the box (checked by the caller)."""
+    q, b = _weighted_system(k0, lines, cents, has, across, cfg, sigma_epipolar_px)
     out: FloatArray = np.asarray(np.linalg.solve(q, b[:, :, None])[:, :, 0], dtype=np.float64)
+    return out
+
+
+def _box_qp_batch(q: FloatArray, b: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """:func:`_box_qp` for many points at once (q: n x 2 x 2, b, lo, hi: n x 2), the same rule: the
+    unconstrained optimum if it is inside the box, else the best of the four edge optima (the first on ties).
+    """
+    k = np.linalg.solve(q, b[:, :, None])[:, :, 0]
+    inside = np.all((k >= lo) & (k <= hi), axis=1)
+    cands = np.empty((len(q), 4, 2))
+    for j, (fixed, bound) in enumerate(((0, lo), (0, hi), (1, lo), (1, hi))):
+        free = 1 - fixed
+        value = bound[:, fixed]
+        cands[:, j, fixed] = value
+        cands[:, j, free] = np.clip(
+            (b[:, free] - q[:, free, fixed] * value) / q[:, free, free], lo[:, free], hi[:, free]
+        )
+    cost = 0.5 * np.einsum("nci,nij,ncj->nc", cands, q, cands) - np.einsum("nci,ni->nc", cands, b)
+    cost = np.where(np.isnan(cost), np.inf, cost)
+    pick = np.argmin(cost, axis=1)
+    best = cands[np.arange(len(q)), pick]
+    best = np.where(np.isfinite(cost.min(axis=1))[:, None], best, np.clip(k, lo, hi))
+    out: FloatArray = np.where(inside[:, None], k, best)
     return out
 
 
@@ -201,22 +239,31 @@ class LocalUndistortion:
     """Distorted <-> undistorted pixels near a fixed set of points, as one affine map per point.
 
     The refinement moves each point by at most H_l pixels from its cascade position, where the lens
-    distortion is affine to far better than 0.001 px; linearising once (one batched Newton solve) instead of
-    undistorting at every step keeps the whole left/right loop well under a millisecond.
+    distortion is affine to far better than 0.001 px; linearising once (one undistortion of the points and
+    two probes each, :func:`~station.measure.stripe.undistort_px`) instead of undistorting at every step
+    keeps the loop's arithmetic to a few flops per point.
     """
 
     def __init__(self, cam: PinholeCamera, base_px: FloatArray, step_px: float = 1.0) -> None:
         base = np.asarray(base_px, dtype=np.float64).reshape(-1, 2)
         n = len(base)
         probe = np.vstack([base, base + np.array([step_px, 0.0]), base + np.array([0.0, step_px])])
-        und = cam.undistort_points(probe)
+        und = undistort_px(cam, probe)
         self.base_px = base
         self.base_und = und[:n]
         jac = np.empty((n, 2, 2))
         jac[:, :, 0] = (und[n : 2 * n] - und[:n]) / step_px
         jac[:, :, 1] = (und[2 * n :] - und[:n]) / step_px
-        self.jac = jac
-        self.jac_inv = np.linalg.inv(jac)
+        self.jac: FloatArray = jac
+        self.jac_inv: FloatArray
+        det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+        if np.all(np.isfinite(det) & (det != 0.0)):  # the 2 x 2 inverses in closed form
+            inv = np.empty_like(jac)
+            inv[:, 0, 0], inv[:, 1, 1] = jac[:, 1, 1] / det, jac[:, 0, 0] / det
+            inv[:, 0, 1], inv[:, 1, 0] = -jac[:, 0, 1] / det, -jac[:, 1, 0] / det
+            self.jac_inv = inv
+        else:
+            self.jac_inv = np.asarray(np.linalg.inv(jac), dtype=np.float64)
 
     def to_undistorted(self, px: FloatArray) -> FloatArray:
         out: FloatArray = self.base_und + np.einsum("nij,nj->ni", self.jac, px - self.base_px)
@@ -238,6 +285,159 @@ def _lines(f: FloatArray, und_src: FloatArray) -> FloatArray:
 # ------------------------------------------------------------------------------------ left/right loop
 
 
+Point = tuple[float, float]
+Line = tuple[float, float, float]
+
+
+def _line_of(f: list[list[float]], point: Point) -> Line:
+    """The epipolar line ``f @ (u, v, 1)`` with a unit normal (NaN when it has none)."""
+    u, v = point
+    a = f[0][0] * u + f[0][1] * v + f[0][2]
+    b = f[1][0] * u + f[1][1] * v + f[1][2]
+    c = f[2][0] * u + f[2][1] * v + f[2][2]
+    norm = math.sqrt(a * a + b * b)
+    if not norm > 0.0:
+        return (math.nan, math.nan, math.nan)
+    return (a / norm, b / norm, c / norm)
+
+
+def _box_qp_point(q: tuple[float, float, float, float], b: Point, lo: Point, hi: Point, k: Point) -> Point:
+    """:func:`_box_qp` for one point in plain floats, ``k`` its unconstrained optimum (outside the box)."""
+    q2 = ((q[0], q[1]), (q[2], q[3]))
+    best, best_cost = (min(max(k[0], lo[0]), hi[0]), min(max(k[1], lo[1]), hi[1])), math.inf
+    for fixed in (0, 1):
+        free = 1 - fixed
+        for value in (lo[fixed], hi[fixed]):
+            other = min(max((b[free] - q2[free][fixed] * value) / q2[free][free], lo[free]), hi[free])
+            p = (value, other) if fixed == 0 else (other, value)
+            qp0 = q2[0][0] * p[0] + q2[0][1] * p[1]
+            qp1 = q2[1][0] * p[0] + q2[1][1] * p[1]
+            cost = 0.5 * (p[0] * qp0 + p[1] * qp1) - (b[0] * p[0] + b[1] * p[1])
+            if cost < best_cost:
+                best, best_cost = p, cost
+    return best
+
+
+class _Side:
+    """One image's key points in the loop, as plain floats: five points cost less as Python numbers than as
+    arrays (each array operation has a fixed cost of a few microseconds, the arithmetic is a few flops)."""
+
+    def __init__(
+        self,
+        local: LocalUndistortion,
+        fund: FloatArray,
+        bounds: tuple[FloatArray, FloatArray],
+        centroider: BlockCentroids,
+        across: Point,
+    ) -> None:
+        self.local = local
+        self.fund = fund.tolist()
+        self.k0: list[Point] = [(x, y) for x, y in local.base_und.tolist()]
+        self.und = list(self.k0)
+        self.px: list[Point] = [(x, y) for x, y in local.base_px.tolist()]
+        self.lo: list[Point] = [(x, y) for x, y in bounds[0].tolist()]
+        self.hi: list[Point] = [(x, y) for x, y in bounds[1].tolist()]
+        self.base_px, self.base_und = list(self.px), list(self.k0)
+        self.jac = local.jac.tolist()
+        self.jac_inv = local.jac_inv.tolist()
+        self.centroider = centroider
+        self.across = across
+        self.lines: list[Line] | None = None  # from the other side's current points
+        self.cents: list[Point | None] | None = None  # at this side's current points (undistorted)
+
+    def lines_from(self, other: _Side) -> list[Line]:
+        if self.lines is None:
+            self.lines = [_line_of(self.fund, p) for p in other.und]
+        return self.lines
+
+    def centroids(self) -> list[Point | None]:
+        if self.cents is None:
+            cents: list[Point | None] = []
+            for i, found in enumerate(self.centroider.centres(self.px)):
+                if found is not None:
+                    cx, cy = found
+                    (bx, by), (ux, uy), jac = self.base_px[i], self.base_und[i], self.jac[i]
+                    dx, dy = cx - bx, cy - by
+                    cents.append(
+                        (ux + (jac[0][0] * dx + jac[0][1] * dy), uy + (jac[1][0] * dx + jac[1][1] * dy))
+                    )
+                else:
+                    cents.append(None)
+            self.cents = cents
+        return self.cents
+
+    def set_points(self, new: list[Point]) -> float:
+        moved = 0.0
+        px: list[Point] = []
+        for i, ((x, y), (ox, oy)) in enumerate(zip(new, self.und, strict=True)):
+            moved = max(moved, math.sqrt((x - ox) ** 2 + (y - oy) ** 2))
+            (bx, by), (ux, uy), inv = self.base_px[i], self.base_und[i], self.jac_inv[i]
+            dx, dy = x - ux, y - uy
+            px.append((bx + (inv[0][0] * dx + inv[0][1] * dy), by + (inv[1][0] * dx + inv[1][1] * dy)))
+        self.und, self.px = new, px
+        self.cents = None
+        return moved
+
+    def epipolar(self, other: _Side) -> list[float]:
+        return [
+            abs(a * x + b * y + c) for (a, b, c), (x, y) in zip(self.lines_from(other), self.und, strict=True)
+        ]
+
+    def centroid_offsets(self) -> list[float]:
+        m0, m1 = self.across
+        return [
+            math.nan if c is None else abs((c[0] - x) * m0 + (c[1] - y) * m1)
+            for c, (x, y) in zip(self.centroids(), self.und, strict=True)
+        ]
+
+
+def _weighted_points(side: _Side, other: _Side, cfg: RefineSettings, sigma_epipolar_px: float) -> list[Point]:
+    """The ``weighted`` solution of every point of ``side`` (the closed form of :func:`solve_point`)."""
+    w1 = 1.0 / cfg.sigma_cnn_px**2
+    w2 = 1.0 / sigma_epipolar_px**2
+    w3_on = 1.0 / cfg.sigma_centroid_px**2
+    m0, m1 = side.across
+    out: list[Point] = []
+    for k0, (a, b, c), cent, lo, hi in zip(
+        side.k0, side.lines_from(other), side.centroids(), side.lo, side.hi, strict=True
+    ):
+        w3 = 0.0 if cent is None else w3_on
+        kc = k0 if cent is None else cent
+        q00 = (w1 + w2 * (a * a)) + w3 * (m0 * m0)
+        q01 = (0.0 + w2 * (a * b)) + w3 * (m0 * m1)
+        q11 = (w1 + w2 * (b * b)) + w3 * (m1 * m1)
+        proj = w3 * (kc[0] * m0 + kc[1] * m1)
+        b0 = (w1 * k0[0] - w2 * c * a) + proj * m0
+        b1 = (w1 * k0[1] - w2 * c * b) + proj * m1
+        det = q00 * q11 - q01 * q01
+        x = (b0 * q11 - q01 * b1) / det
+        y = (q00 * b1 - q01 * b0) / det
+        if x < lo[0] or x > hi[0] or y < lo[1] or y > hi[1]:  # the box binds: solve exactly
+            x, y = _box_qp_point((q00, q01, q01, q11), (b0, b1), lo, hi, (x, y))
+        out.append((x, y))
+    return out
+
+
+def _general_points(side: _Side, other: _Side, cfg: RefineSettings, sigma_epipolar_px: float) -> list[Point]:
+    """Any formulation, one :class:`PointProblem` per point (the ``minimax`` and ``lexicographic`` ones)."""
+    out: list[Point] = []
+    across = np.array(side.across)
+    for k0, line, cent, lo, hi in zip(
+        side.k0, side.lines_from(other), side.centroids(), side.lo, side.hi, strict=True
+    ):
+        problem = PointProblem(
+            np.array(k0),
+            np.array(line),
+            None if cent is None else np.array(cent),
+            np.array(lo),
+            np.array(hi),
+            across,
+        )
+        x, y = solve_point(problem, cfg, sigma_epipolar_px).tolist()
+        out.append((x, y))
+    return out
+
+
 def refine_keypoints(
     left_image: NDArray[np.uint8],
     right_image: NDArray[np.uint8],
@@ -255,113 +455,72 @@ def refine_keypoints(
     Inputs and outputs are distorted pixel coordinates (as the images are); the optimisation runs in
     undistorted pixels, where epipolar lines are straight. One round refines every left point against the
     epipolar lines of the current right points, then every right point against the new left points.
+
+    Each set of epipolar lines and of centroids is computed once per change of the points it depends on,
+    each centroid block once per image (:class:`BlockCentroids`), and the few points are plain floats.
     """
     cfg = settings or RefineSettings()
     sigma_epi = max(cfg.sigma_epipolar_px if cfg.sigma_epipolar_px is not None else rms_px, 0.1)
     stop_px = max(rms_px, cfg.stop_floor_px)
-    sides = ("left", "right")
-    images = {"left": left_image, "right": right_image}
-    axes = {"left": axis_left, "right": axis_right}
-    cnn = {
-        "left": np.asarray(cnn_left_px, dtype=np.float64).reshape(-1, 2),
-        "right": np.asarray(cnn_right_px, dtype=np.float64).reshape(-1, 2),
-    }
-    n_points = len(cnn["left"])
-    local = {side: LocalUndistortion(rig.camera(side), cnn[side]) for side in sides}
-    k0 = {side: local[side].base_und for side in sides}
-    und = {side: k0[side].copy() for side in sides}
-    px = {side: cnn[side].copy() for side in sides}
-    f_lr = rig.fundamental  # x_r^T F x_l = 0: lines in the right image are F x_l, in the left F^T x_r
-    fund = {"right": f_lr, "left": f_lr.T}  # keyed by the image the lines live in
+    cams = (rig.left, rig.right)
+    cnn = (
+        np.asarray(cnn_left_px, dtype=np.float64).reshape(-1, 2),
+        np.asarray(cnn_right_px, dtype=np.float64).reshape(-1, 2),
+    )
+    n_points = len(cnn[0])
+    # x_r^T F x_l = 0: lines in the right image are F x_l, in the left F^T x_r (the ideal twin keeps F)
+    f_lr = ideal_rig(rig).fundamental
     h_l = cfg.half_height_px
-    bounds = {}
-    for side in sides:
-        w, h = rig.camera(side).image_size_px
-        lo = np.maximum(k0[side] - h_l, [-0.5, -0.5])
-        hi = np.maximum(np.minimum(k0[side] + h_l, [w - 0.5, h - 0.5]), lo)
-        bounds[side] = (lo, hi)
-    centroid_cache: dict[str, FloatArray] = {}
-    across = {
-        side: np.array([0.0, 1.0]) if axes[side] == "columns" else np.array([1.0, 0.0]) for side in sides
-    }
-
-    def centroids_und(side: str) -> FloatArray:
-        if side not in centroid_cache:
-            c = block_centroids_px(images[side], px[side], h_l, axis=axes[side])
-            good = np.all(np.isfinite(c), axis=1)
-            c_und = np.full_like(c, np.nan)
-            if np.any(good):
-                c_und[good] = local[side].to_undistorted(np.where(good[:, None], c, px[side]))[good]
-            centroid_cache[side] = c_und
-        return centroid_cache[side]
-
+    sides = []
+    for cam, base, fund, image, axis in zip(
+        cams, cnn, (f_lr.T, f_lr), (left_image, right_image), (axis_left, axis_right), strict=True
+    ):
+        local = LocalUndistortion(cam, base)
+        w, h = cam.image_size_px
+        lo = np.maximum(local.base_und - h_l, [-0.5, -0.5])
+        hi = np.maximum(np.minimum(local.base_und + h_l, [w - 0.5, h - 0.5]), lo)
+        across = (0.0, 1.0) if axis == "columns" else (1.0, 0.0)
+        sides.append(_Side(local, fund, (lo, hi), BlockCentroids(image, h_l, axis=axis), across))
+    left, right = sides
+    solve = _weighted_points if cfg.formulation == "weighted" else _general_points
     on_stripe = np.ones(n_points, dtype=bool)
 
-    def refine_side(side: str) -> float:
-        other = "right" if side == "left" else "left"
-        lines = _lines(fund[side], und[other])
-        cents = centroids_und(side)
-        has = np.all(np.isfinite(cents), axis=1)
-        on_stripe[~has] = False
-        lo, hi = bounds[side]
-        if cfg.formulation == "weighted":
-            new = _weighted_batch(k0[side], lines, cents, has, across[side], cfg, sigma_epi)
-            todo = np.nonzero(np.any((new < lo) | (new > hi), axis=1))[0]  # the box binds: solve exactly
-        else:
-            new = np.empty((n_points, 2))
-            todo = np.arange(n_points)
-        for i in todo:
-            problem = PointProblem(
-                k0[side][i], lines[i], cents[i] if has[i] else None, lo[i], hi[i], across[side]
-            )
-            new[i] = solve_point(problem, cfg, sigma_epi)
-        moved = float(np.max(np.linalg.norm(new - und[side], axis=1), initial=0.0))
-        und[side] = new
-        px[side] = local[side].to_distorted(new)
-        centroid_cache.pop(side, None)
+    def refine_side(side: _Side, other: _Side) -> float:
+        for i, c in enumerate(side.centroids()):
+            if c is None:
+                on_stripe[i] = False
+        moved = side.set_points(solve(side, other, cfg, sigma_epi))
+        other.lines = None
         return moved
 
-    def distances() -> tuple[FloatArray, FloatArray]:
-        epi = np.empty((n_points, 2))
-        cen = np.full((n_points, 2), np.nan)
-        for j, side in enumerate(sides):
-            other = "right" if side == "left" else "left"
-            lines = _lines(fund[side], und[other])
-            epi[:, j] = np.abs(np.sum(lines[:, :2] * und[side], axis=1) + lines[:, 2])
-            cen[:, j] = np.abs((centroids_und(side) - und[side]) @ across[side])
-        return epi, cen
+    def epipolar_distances() -> FloatArray:
+        return np.column_stack([left.epipolar(right), right.epipolar(left)]).reshape(n_points, 2)
 
     iterations = 0
     converged = False
-    initial_epi = np.column_stack(
-        [
-            np.abs(
-                np.sum(_lines(fund[side], und[o])[:, :2] * und[side], axis=1)
-                + _lines(fund[side], und[o])[:, 2]
-            )
-            for side, o in (("left", "right"), ("right", "left"))
-        ]
-    )
+    initial_epi = epipolar_distances()
     epi, cen = initial_epi, np.full((n_points, 2), np.nan)
     for iterations in range(1, cfg.max_iterations + 1):  # noqa: B007 - the count is reported
-        moved = max(refine_side("left"), refine_side("right"))
-        epi, cen = distances()
+        moved = max(refine_side(left, right), refine_side(right, left))
+        epi = epipolar_distances()
+        cen = np.column_stack([left.centroid_offsets(), right.centroid_offsets()]).reshape(n_points, 2)
         worst = max(float(np.max(epi)), float(np.nanmax(cen, initial=0.0)))
         if worst < stop_px:
             converged = True
             break
         if moved < cfg.move_tol_px:
             break
+    und_l, und_r = np.array(left.und).reshape(-1, 2), np.array(right.und).reshape(-1, 2)
     return RefineResult(
-        px["left"],
-        px["right"],
+        np.array(left.px).reshape(-1, 2),
+        np.array(right.px).reshape(-1, 2),
         iterations,
         converged,
         epi,
         cen,
         stop_px,
         on_stripe,
-        und["left"],
-        und["right"],
+        und_l,
+        und_r,
         initial_epi,
     )

@@ -11,15 +11,24 @@ Matching uses the fact that both cameras see the same 3D laser curve: a stripe p
 corresponds to where the epipolar line of that point crosses the stripe of the other image. The crossing is
 the intersection of the epipolar line with a line fitted to the other image's centres near it, so no ordering
 of the centres is needed. Everything is vectorised over the ROI: a few milliseconds for a bead-sized region.
+
+Speed (the measurement budget is ~20 ms per pair with the cascade): with a few hundred values per array,
+NumPy's fixed cost per call dominates, so the hot paths count calls. The Hessian is evaluated only at the
+candidate pixels, medians come from sorts of contiguous scan lines (or one partition), undistortion and
+projection go through OpenCV (checked against the geometry's own model), epipolar matching looks only at
+the centres in a window around each line (:func:`near_line_pairs`), and the distortion-free twin rig
+(:class:`IdealRig`) skips the identity distortion steps. Each fast path gives the plain form's result to
+rounding, and the unit tests compare them.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from station.geometry import FloatArray, PinholeCamera, StereoRig
 
@@ -56,7 +65,7 @@ class StripeCurve:
 
     @property
     def median_contrast(self) -> float:
-        return float(np.median(self.contrast)) if len(self) else 0.0
+        return median_f64(self.contrast) if len(self) else 0.0
 
 
 def empty_curve(axis: str = "columns") -> StripeCurve:
@@ -73,6 +82,56 @@ def clip_roi(roi_px: tuple[float, float, float, float], shape: tuple[int, ...]) 
     return x1, y1, x2, y2
 
 
+def _median_along_axis0(a: NDArray[np.generic]) -> NDArray[np.float32]:
+    """``np.median(a, axis=0)`` as float32 (the same values) for 8-bit or float32 data, by a sort of each
+    scan line made a contiguous float32 row (NumPy's SIMD sort): several times faster than the partition
+    ``np.median`` runs along a strided axis."""
+    lines = np.ascontiguousarray(a.T, dtype=np.float32)
+    srt = np.sort(lines, axis=1)
+    n = a.shape[0]
+    if n % 2:
+        return srt[:, n // 2].astype(np.float32)
+    lower, upper = srt[:, n // 2 - 1].astype(np.float32), srt[:, n // 2].astype(np.float32)
+    out: NDArray[np.float32] = (lower + upper) / np.float32(2.0)
+    return out
+
+
+def _median_all(a: NDArray[np.float32]) -> float:
+    """``float(np.median(a))`` of a float32 array without NaN (the same value), by one partition."""
+    flat = a.ravel()
+    n = int(flat.size)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(flat, k)[k])
+    part = np.partition(flat, (k - 1, k))
+    return float((part[k - 1] + part[k]) / np.float32(2.0))
+
+
+def median_f64(a: FloatArray) -> float:
+    """``float(np.median(a))`` of a non-empty float array without NaN (the same value), by one partition
+    (``np.median`` costs ten times more on the few hundred values the pipeline takes medians of)."""
+    flat = np.asarray(a, dtype=np.float64).ravel()
+    n = int(flat.size)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(flat, k)[k])
+    part = np.partition(flat, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2.0)
+
+
+def _median_u8(values: NDArray[np.uint8]) -> np.float32:
+    """``np.median`` of 8-bit values as float32 (the same value), from their histogram."""
+    data = np.ascontiguousarray(values)
+    hist = cv2.calcHist([data.reshape(-1, 1)], [0], None, [256], [0, 256]).ravel()
+    cum = np.cumsum(hist.astype(np.float64))  # exact counts
+    n = int(data.size)
+    upper = int(np.searchsorted(cum, n // 2, side="right"))  # the value of rank n // 2 (0-based)
+    if n % 2:
+        return np.float32(upper)
+    lower = int(np.searchsorted(cum, n // 2 - 1, side="right"))
+    return (np.float32(lower) + np.float32(upper)) / np.float32(2.0)
+
+
 def stripe_width_px(sub: FloatArray, axis: str) -> tuple[float, FloatArray, float]:
     """(median FWHM across the stripe, background per scan line, noise) of an ROI.
 
@@ -84,13 +143,42 @@ def stripe_width_px(sub: FloatArray, axis: str) -> tuple[float, FloatArray, floa
     background = np.median(across, axis=0)
     diffs = np.abs(np.diff(across, axis=0))
     noise = float(1.4826 * np.median(diffs) / np.sqrt(2.0)) + 0.5
-    peak = across.max(axis=0)
+    return _fwhm(across, background, noise), background, noise
+
+
+def _fwhm(across: NDArray[np.generic], background: NDArray[np.floating], noise: float) -> float:
+    peak = across.max(axis=0).astype(np.float32)
     strong = peak - background > max(10.0, 5.0 * noise)
     if not np.any(strong):
-        return 0.0, background, noise
+        return 0.0
     half = background[strong] + 0.5 * (peak[strong] - background[strong])
-    fwhm = float(np.median(np.sum(across[:, strong] >= half[None, :], axis=0)))
-    return fwhm, background, noise
+    return float(np.median(np.sum(across[:, strong] >= half[None, :], axis=0)))
+
+
+def _stripe_width_u8(sub_u8: NDArray[np.uint8], axis: str) -> tuple[float, float]:
+    """:func:`stripe_width_px` (FWHM, noise) of an 8-bit ROI: the same values, from one sort of the scan
+    lines (each made a contiguous float32 row: the SIMD sort) and a histogram of the neighbour differences."""
+    across = sub_u8 if axis == "columns" else sub_u8.T
+    lines_u8 = np.ascontiguousarray(across.T)  # one scan line (across the stripe) per row
+    lines = lines_u8.astype(np.float32)
+    srt = np.sort(lines, axis=1)
+    n = lines.shape[1]
+    background = srt[:, n // 2] if n % 2 else (srt[:, n // 2 - 1] + srt[:, n // 2]) / np.float32(2.0)
+    diffs: NDArray[np.uint8] = np.asarray(cv2.absdiff(lines_u8[:, 1:], lines_u8[:, :-1]), dtype=np.uint8)
+    noise = float(1.4826 * _median_u8(diffs) / np.sqrt(2.0)) + 0.5
+    peak = srt[:, -1]
+    strong = peak - background > max(10.0, 5.0 * noise)
+    if not np.any(strong):
+        return 0.0, noise
+    half = background[strong] + 0.5 * (peak[strong] - background[strong])
+    return median_f64(np.sum(lines[strong] >= half[:, None], axis=1)), noise
+
+
+def _line_background(g: NDArray[np.float32], axis: str) -> NDArray[np.float32]:
+    """The median of every scan line of ``g``, shaped to broadcast against it."""
+    if axis == "columns":
+        return _median_along_axis0(g)[None, :]
+    return _median_along_axis0(g.T)[:, None]
 
 
 def extract_centres(
@@ -107,6 +195,9 @@ def extract_centres(
     A centre counts when the smoothed stripe stands ``min_contrast_grey`` above its scan line's background
     and ``min_snr`` times above the ROI's noise. ``sigma_px`` (the smoothing scale) defaults to the
     stripe's own Gaussian sigma estimated from its full width at half maximum, clipped to 1..4 px.
+
+    The cheap tests (contrast, local brightness, inside the ROI) run on every pixel; the Hessian's
+    eigen-analysis and the Taylor step only on the pixels that pass them, a few percent of the ROI.
     """
     if axis not in ("columns", "rows"):
         raise ValueError(f"axis must be 'columns' or 'rows', got {axis!r}")
@@ -115,10 +206,10 @@ def extract_centres(
     x1, y1, x2, y2 = clip_roi(roi_px or (0, 0, image.shape[1] - 1, image.shape[0] - 1), image.shape)
     if x2 - x1 < 4 or y2 - y1 < 4:
         return empty_curve(axis)
-    fwhm, _, noise = stripe_width_px(image[y1 : y2 + 1, x1 : x2 + 1].astype(np.float32), axis)
+    fwhm, noise = _stripe_width_u8(image[y1 : y2 + 1, x1 : x2 + 1], axis)
     if fwhm <= 0.0:
         return empty_curve(axis)
-    sigma = float(np.clip(fwhm / 2.355, 1.0, 4.0)) if sigma_px is None else float(sigma_px)
+    sigma = min(max(fwhm / 2.355, 1.0), 4.0) if sigma_px is None else float(sigma_px)
     # Smooth a margin beyond the ROI so the centres near its edges see real pixels, not a replicated border.
     pad = int(np.ceil(3.0 * sigma)) + 2
     roi_x1, roi_y1, roi_x2, roi_y2 = x1, y1, x2, y2
@@ -126,12 +217,50 @@ def extract_centres(
     x2, y2 = min(image.shape[1] - 1, x2 + pad), min(image.shape[0] - 1, y2 + pad)
     raw = image[y1 : y2 + 1, x1 : x2 + 1]
     sub = raw.astype(np.float32)
-    g = cv2.GaussianBlur(sub, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
-    gx = cv2.filter2D(g, -1, _D1, borderType=cv2.BORDER_REPLICATE)
-    gy = cv2.filter2D(g, -1, _D1.T, borderType=cv2.BORDER_REPLICATE)
-    gxx = cv2.filter2D(g, -1, _D2, borderType=cv2.BORDER_REPLICATE)
-    gyy = cv2.filter2D(g, -1, _D2.T, borderType=cv2.BORDER_REPLICATE)
-    gyx = cv2.filter2D(g, -1, _DXY, borderType=cv2.BORDER_REPLICATE)
+    g: NDArray[np.float32] = np.asarray(
+        cv2.GaussianBlur(sub, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE), dtype=np.float32
+    )
+    # Background per scan line (its median across the stripe), on the smoothed, padded ROI; never above the
+    # ROI's median, for scan lines that run along a stretch of stripe (a steep flank scanned by columns).
+    line_bg = _line_background(g, axis)
+    contrast = g - np.minimum(line_bg, _median_all(g))
+    sigma_total2 = (fwhm / 2.355) ** 2 + sigma**2
+    # Junction artefacts (where the stripe bends sharply at a toe) sit on the flank of the real ridge: a
+    # centre must be at least 55 % as bright as the brightest smoothed pixel within 1.5 sigma_total of it.
+    reach = int(np.ceil(1.5 * np.sqrt(sigma_total2)))
+    local_max = cv2.dilate(contrast, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8))
+    # candidates: inside the ROI, not within 2 px of the padded ROI's border, bright enough
+    wy1, wy2 = max(2, roi_y1 - y1), min(g.shape[0] - 2, roi_y2 - y1 + 1)
+    wx1, wx2 = max(2, roi_x1 - x1), min(g.shape[1] - 2, roi_x2 - x1 + 1)
+    if wy2 <= wy1 or wx2 <= wx1:
+        return empty_curve(axis)
+    window = contrast[wy1:wy2, wx1:wx2]
+    cand = (window >= max(min_contrast_grey, min_snr * noise)) & (
+        window >= 0.55 * local_max[wy1:wy2, wx1:wx2]
+    )
+    w_rows, w_cols = np.nonzero(cand)
+    if len(w_rows) == 0:
+        return empty_curve(axis)
+    # Derivatives at the candidates only: the same stencils as cv2.filter2D would apply (no candidate lies
+    # within 2 px of the padded ROI's border, so no border handling is involved).
+    width = g.shape[1]
+    rows, cols = w_rows + wy1, w_cols + wx1
+    flat = rows * width + cols
+    gf = g.ravel()
+    c = contrast.ravel()[flat]
+    g_c = gf[flat]
+    g_l, g_r = gf[flat - 1], gf[flat + 1]
+    g_u, g_d = gf[flat - width], gf[flat + width]
+    gx = _D1[0, 0] * g_l + _D1[0, 2] * g_r
+    gy = _D1[0, 0] * g_u + _D1[0, 2] * g_d
+    gxx = g_l + _D2[0, 1] * g_c + g_r
+    gyy = g_u + _D2[0, 1] * g_c + g_d
+    gyx = (
+        _DXY[0, 0] * gf[flat - width - 1]
+        + _DXY[0, 2] * gf[flat - width + 1]
+        + _DXY[2, 0] * gf[flat + width - 1]
+        + _DXY[2, 2] * gf[flat + width + 1]
+    )
     # Hessian [[gxx, gxy], [gxy, gyy]]: its most negative eigenvalue and eigenvector (across the ridge)
     half_tr = 0.5 * (gxx + gyy)
     root = np.sqrt((0.5 * (gxx - gyy)) ** 2 + gyx**2)
@@ -147,48 +276,112 @@ def extract_centres(
     curv = gxx * nx * nx + 2.0 * gyx * nx * ny + gyy * ny * ny
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -(gx * nx + gy * ny) / curv
-    # Background per scan line (its median across the stripe), on the smoothed, padded ROI; never above the
-    # ROI's median, for scan lines that run along a stretch of stripe (a steep flank scanned by columns).
-    line_bg = np.median(g, axis=0)[None, :] if axis == "columns" else np.median(g, axis=1)[:, None]
-    contrast = g - np.minimum(line_bg, float(np.median(g)))
     # a true centre is curved across like the stripe itself: -g'' >= a third of contrast / sigma_total^2
-    sigma_total2 = (fwhm / 2.355) ** 2 + sigma**2
     ok = (
-        (lam < -np.maximum(contrast, 0.0) / (3.0 * sigma_total2))
+        (lam < -np.maximum(c, 0.0) / (3.0 * sigma_total2))
         & (curv < 0)
         & (np.abs(t * nx) <= 0.5)
         & (np.abs(t * ny) <= 0.5)
-        & (contrast >= min_contrast_grey)
-        & (contrast >= min_snr * noise)
     )
-    # Junction artefacts (where the stripe bends sharply at a toe) sit on the flank of the real ridge: a
-    # centre must be at least 55 % as bright as the brightest smoothed pixel within 1.5 sigma_total of it.
-    reach = int(np.ceil(1.5 * np.sqrt(sigma_total2)))
-    local_max = cv2.dilate(contrast, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8))
-    ok &= contrast >= 0.55 * local_max
-    ok[:2, :] = ok[-2:, :] = False
-    ok[:, :2] = ok[:, -2:] = False
-    inside = np.zeros_like(ok)
-    inside[roi_y1 - y1 : roi_y2 - y1 + 1, roi_x1 - x1 : roi_x2 - x1 + 1] = True
-    ok &= inside
-    rows, cols = np.nonzero(ok)
-    if len(rows) == 0:
+    if not np.any(ok):
         return empty_curve(axis)
-    tt = t[rows, cols]
-    px = cols + tt * nx[rows, cols] + x1
-    py = rows + tt * ny[rows, cols] + y1
+    rows, cols, tt, nx, ny = rows[ok], cols[ok], t[ok], nx[ok], ny[ok]
+    px = cols + tt * nx + x1
+    py = rows + tt * ny + y1
     pts = np.column_stack([px, py]).astype(np.float64)
     order = np.argsort(pts[:, 0] if axis == "columns" else pts[:, 1], kind="stable")
-    normals = np.column_stack([nx[rows, cols], ny[rows, cols]]).astype(np.float64)
+    normals = np.column_stack([nx, ny]).astype(np.float64)
     return StripeCurve(
         pts[order],
-        contrast[rows, cols].astype(np.float64)[order],
+        c[ok].astype(np.float64)[order],
         (raw[rows, cols] >= SATURATION_LEVEL)[order],
         normals[order],
         axis,
         noise,
         sigma,
     )
+
+
+def _line_centroids(
+    img: NDArray[np.uint8], s0: NDArray[np.int64], r0: NDArray[np.int64], half_height_px: int
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Per block (scan-line index ``s0``, centre row ``r0``, both inside ``img``): the stripe centroid's
+    offset from ``r0`` on the two 3-line windows starting at ``s0 - 1`` and ``s0`` (k x 2), and whether the
+    block holds a stripe."""
+    offs = np.arange(-half_height_px, half_height_px + 1)
+    rows = r0[:, None] + offs[None, :]  # k x L
+    block = img[rows[:, :, None], s0[:, None, None] + np.arange(-1, 3)[None, None, :]].astype(np.float64)
+    mid3 = block[:, :, 1] + block[:, :, 2]
+    lines = np.stack([block[:, :, 0] + mid3, mid3 + block[:, :, 3]], axis=1) / 3.0  # k x 2 x L
+    half = lines.shape[2] // 2
+    bg = np.partition(lines, half, axis=2)[:, :, half : half + 1]  # the median (odd length)
+    peak = lines.max(axis=2, keepdims=True)
+    weights = np.maximum(lines - (bg + 0.3 * (peak - bg)), 0.0)
+    total = weights.sum(axis=2)
+    ok = ((total > 0) & (peak[:, :, 0] - bg[:, :, 0] >= 1.0)).all(axis=1)
+    centre_idx: FloatArray = (weights @ offs.astype(np.float64)) / np.where(total > 0, total, 1.0)  # k x 2
+    return centre_idx, ok
+
+
+class BlockCentroids:
+    """:func:`block_centroids_px` on one image, remembering every block it has evaluated.
+
+    A block's two per-scan-line centroids depend only on its integer cell (the scan line below the point
+    and the rounded row across); the point's fractional position only interpolates between them. The
+    refinement's left/right loop asks again and again for points that stay in the same cell, so each cell
+    is evaluated once per image and every later call is the interpolation alone.
+    """
+
+    def __init__(self, image: NDArray[np.uint8], half_height_px: int, *, axis: str = "columns") -> None:
+        self._img = image if axis == "columns" else image.T
+        self._half = int(half_height_px)
+        self._axis = axis
+        self._cells: dict[tuple[int, int], tuple[float, float, bool]] = {}
+
+    def __call__(self, points_px: FloatArray) -> FloatArray:
+        pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        out = np.full((len(pts), 2), np.nan)
+        for i, c in enumerate(self.centres([(x, y) for x, y in pts.tolist()])):
+            if c is not None:
+                out[i] = c
+        return out
+
+    def centres(self, points_px: list[tuple[float, float]]) -> list[tuple[float, float] | None]:
+        """The centroids of a few points as plain floats (None: no stripe in the block)."""
+        columns = self._axis == "columns"
+        n_across, n_along = self._img.shape[:2]
+        h_l = self._half
+        cells = self._cells
+        out: list[tuple[float, float] | None] = [None] * len(points_px)
+        # A handful of points per call: plain Python per point beats two dozen array operations.
+        todo: list[tuple[int, float, int, int]] = []
+        for i, (x, y) in enumerate(points_px):
+            along, across = (x, y) if columns else (y, x)
+            if not (math.isfinite(along) and math.isfinite(across)):
+                continue
+            s0, r0 = math.floor(along), round(across)  # round() is half-to-even, as np.round
+            # rows clipped at the image edge would shift the offsets: such blocks are refused
+            if s0 < 1 or s0 + 2 > n_along - 1 or r0 - h_l < 0 or r0 + h_l > n_across - 1:
+                continue
+            todo.append((i, along, s0, r0))
+        missing = [(s0, r0) for _, _, s0, r0 in todo if (s0, r0) not in cells]
+        if missing:
+            self._evaluate(missing)
+        for i, along, s0, r0 in todo:
+            c0, c1, good = cells[(s0, r0)]
+            if not good:
+                continue
+            frac = along - s0
+            centre = r0 + (1.0 - frac) * c0 + frac * c1
+            out[i] = (along, centre) if columns else (centre, along)
+        return out
+
+    def _evaluate(self, missing: list[tuple[int, int]]) -> None:
+        new = list(dict.fromkeys(missing))
+        cell = np.array(new, dtype=np.int64)
+        centre_new, ok_new = _line_centroids(self._img, cell[:, 0], cell[:, 1], self._half)
+        for key, (c0, c1), good in zip(new, centre_new.tolist(), ok_new.tolist(), strict=True):
+            self._cells[key] = (c0, c1, good)
 
 
 def block_centroids_px(
@@ -201,48 +394,10 @@ def block_centroids_px(
     background; the profile is thresholded at 30 % of its peak over background before the centroid is
     taken, which keeps it unbiased on a saturated stripe. The centroid is interpolated between the two
     scan lines that bracket the point, so a sloping stripe gives no half-pixel rounding error. A block
-    without stripe (flat) or outside the image gives NaN.
+    without stripe (flat) or outside the image gives NaN. (:class:`BlockCentroids` is the same, for many
+    calls on one image.)
     """
-    img = image if axis == "columns" else image.T
-    pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
-    along = pts[:, 0] if axis == "columns" else pts[:, 1]
-    across = pts[:, 1] if axis == "columns" else pts[:, 0]
-    n_across, n_along = img.shape[:2]
-    out = np.full((len(pts), 2), np.nan)
-    finite = np.isfinite(along) & np.isfinite(across)
-    s0 = np.floor(np.where(finite, along, 0.0)).astype(np.int64)
-    r0 = np.round(np.where(finite, across, 0.0)).astype(np.int64)
-    # rows clipped at the image edge would shift the offsets: such blocks are refused
-    inside = (
-        finite
-        & (s0 >= 1)
-        & (s0 + 2 <= n_along - 1)
-        & (r0 - half_height_px >= 0)
-        & (r0 + half_height_px <= n_across - 1)
-    )
-    idx = np.nonzero(inside)[0]
-    if len(idx) == 0:
-        return out
-    offs = np.arange(-half_height_px, half_height_px + 1)
-    rows = r0[idx, None] + offs[None, :]  # k x L
-    block = img[rows[:, :, None], s0[idx, None, None] + np.arange(-1, 3)[None, None, :]].astype(np.float64)
-    mid3 = block[:, :, 1] + block[:, :, 2]
-    lines = np.stack([block[:, :, 0] + mid3, mid3 + block[:, :, 3]], axis=1) / 3.0  # k x 2 x L
-    half = lines.shape[2] // 2
-    bg = np.partition(lines, half, axis=2)[:, :, half : half + 1]  # the median (odd length)
-    peak = lines.max(axis=2, keepdims=True)
-    weights = np.maximum(lines - (bg + 0.3 * (peak - bg)), 0.0)
-    total = weights.sum(axis=2)
-    ok = ((total > 0) & (peak[:, :, 0] - bg[:, :, 0] >= 1.0)).all(axis=1)
-    centre_idx = (weights @ offs.astype(np.float64)) / np.where(total > 0, total, 1.0)  # k x 2
-    frac = along[idx] - s0[idx]
-    centre = r0[idx] + (1.0 - frac) * centre_idx[:, 0] + frac * centre_idx[:, 1]
-    good = idx[ok]
-    if axis == "columns":
-        out[good, 0], out[good, 1] = along[good], centre[ok]
-    else:
-        out[good, 0], out[good, 1] = centre[ok], along[good]
-    return out
+    return BlockCentroids(image, half_height_px, axis=axis)(points_px)
 
 
 def block_centroid_px(
@@ -263,18 +418,193 @@ def stripe_axis(direction_px: FloatArray) -> str:
 # ------------------------------------------------------------------------------------------- stereo matching
 
 
+# OpenCV's iterative undistortion, stopped when converged (or after 20 steps): on the lenses the station
+# calibrates it agrees with the geometry's Newton solve to ~1e-12 px; each camera is checked once.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-12)
+_UNDISTORT_AGREE_PX = 1e-9
+_FAST_UNDISTORT: dict[int, tuple[PinholeCamera, bool]] = {}
+
+
+def _cv2_undistort(cam: PinholeCamera, pts: FloatArray) -> FloatArray:
+    out = cv2.undistortPoints(
+        pts.reshape(-1, 1, 2), cam.K, cam.dist, R=None, P=cam.K, criteria=_UNDISTORT_CRITERIA
+    )
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+
+def _fast_undistort_ok(cam: PinholeCamera) -> bool:
+    """Whether OpenCV's loop solves this camera's distortion equation, over a grid reaching beyond the image
+    edges: its answers, distorted again by the geometry's own model, must land on the grid points (the
+    equation the Newton solve solves; distortion is smooth, so the grid covers the image)."""
+    hit = _FAST_UNDISTORT.get(id(cam))
+    if hit is not None and hit[0] is cam:
+        return hit[1]
+    w, h = cam.image_size_px
+    gx, gy = np.meshgrid(np.linspace(-0.1 * w, 1.1 * w, 17), np.linspace(-0.1 * h, 1.1 * h, 17))
+    grid = np.column_stack([gx.ravel(), gy.ravel()])
+    with np.errstate(all="ignore"):
+        und = _cv2_undistort(cam, grid)
+        k = cam.K
+        ny = (und[:, 1] - k[1, 2]) / k[1, 1]
+        nx = (und[:, 0] - k[0, 2] - k[0, 1] * ny) / k[0, 0]
+        diff = np.abs(cam.normalized_to_pixels(np.column_stack([nx, ny])) - grid)
+    ok = bool(np.all(diff <= _UNDISTORT_AGREE_PX))
+    if len(_FAST_UNDISTORT) > 16:
+        _FAST_UNDISTORT.clear()
+    _FAST_UNDISTORT[id(cam)] = (cam, ok)
+    return ok
+
+
+def undistort_px(cam: PinholeCamera, points_px: FloatArray) -> FloatArray:
+    """``cam.undistort_points(points_px)`` (distorted -> ideal pixels) at a fraction of the cost.
+
+    The geometry's Newton solve is ~30 array operations per step, a fixed cost that dominates for the few
+    hundred stripe centres or ten key points the pipeline undistorts per image; OpenCV's loop runs in C.
+    A camera on which the two disagree (checked once over the image) keeps the Newton solve.
+    """
+    pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0 or not np.any(cam.dist) or not _fast_undistort_ok(cam):
+        return cam.undistort_points(pts)
+    return _cv2_undistort(cam, pts)
+
+
+def project_px(rig: StereoRig, points_cam_mm: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``rig.project(points)`` (left camera frame, mm -> distorted pixels in both images), by OpenCV's
+    projection: the same distortion model in C instead of ~20 array operations per camera. A camera with a
+    skewed ``K`` (which cv2.projectPoints ignores) keeps the geometry's projection."""
+    p = np.asarray(points_cam_mm, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0 or rig.left.K[0, 1] != 0.0 or rig.right.K[0, 1] != 0.0:
+        return rig.project(p)
+    zero = np.zeros(3)
+    out = []
+    for cam, pts in ((rig.left, p), (rig.right, p @ rig.R.T + rig.T)):
+        proj, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), zero, zero, cam.K, cam.dist)
+        out.append(np.asarray(proj, dtype=np.float64).reshape(-1, 2))
+    return out[0], out[1]
+
+
 def _undistorted_to_pixels(rig: StereoRig, side: str, und_px: FloatArray) -> FloatArray:
     cam = rig.camera(side)
     k = cam.K
     ny = (und_px[:, 1] - k[1, 2]) / k[1, 1]
     nx = (und_px[:, 0] - k[0, 2] - k[0, 1] * ny) / k[0, 0]
-    return cam.normalized_to_pixels(np.column_stack([nx, ny]))
+    if len(und_px) == 0 or k[0, 1] != 0.0 or not np.all(np.isfinite(und_px)):
+        return cam.normalized_to_pixels(np.column_stack([nx, ny]))
+    # the distortion model in C (cv2.projectPoints of the rays (x, y, 1); it has no skew term)
+    rays = np.column_stack([nx, ny, np.ones(len(nx))]).reshape(-1, 1, 3)
+    proj, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), k, cam.dist)
+    return np.asarray(proj, dtype=np.float64).reshape(-1, 2)
 
 
-_IDEAL: dict[int, tuple[StereoRig, StereoRig]] = {}
+class IdealRig(StereoRig):
+    """A distortion-free rig (:func:`ideal_rig`) whose pixel operations skip the distortion model.
+
+    With zero distortion, undistorting is the identity and projecting is ``K``: the epipolar lines,
+    triangulation and projection below are the :class:`StereoRig` ones without the round trips through
+    normalised coordinates, and with the fundamental matrix computed once.
+    """
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if np.any(self.left.dist) or np.any(self.right.dist):
+            raise ValueError("IdealRig: both cameras must be distortion-free")
+        f = StereoRig.fundamental.fget(self)  # type: ignore[attr-defined]
+        m1, m2 = self.projection_matrices()
+        m = np.stack([m1, m1, m2, m2])  # the rows of eq. (5): (u m3 - m1), (v m3 - m2) per view
+        rows = np.arange(4) % 2
+        object.__setattr__(self, "_f", f)
+        object.__setattr__(self, "_m3", m[:, 2, :])  # 4 x 4
+        object.__setattr__(self, "_mrow", m[np.arange(4), rows, :])  # 4 x 4
+
+    @property
+    def fundamental(self) -> FloatArray:
+        out: FloatArray = self._f  # type: ignore[attr-defined]
+        return out
+
+    def epipolar_lines(self, pts_px: ArrayLike, from_side: str = "left") -> FloatArray:
+        self.camera(from_side)  # validates the side
+        p = np.asarray(pts_px, dtype=np.float64).reshape(-1, 2)
+        f = self._f if from_side == "left" else self._f.T  # type: ignore[attr-defined]
+        lines = p @ f[:, :2].T + f[:, 2]
+        out: FloatArray = lines / np.sqrt(lines[:, 0:1] ** 2 + lines[:, 1:2] ** 2)
+        return out
+
+    def triangulate(self, pts_left_px: ArrayLike, pts_right_px: ArrayLike) -> FloatArray:
+        ul = np.asarray(pts_left_px, dtype=np.float64).reshape(-1, 2)
+        ur = np.asarray(pts_right_px, dtype=np.float64).reshape(-1, 2)
+        if len(ul) != len(ur):
+            raise ValueError(f"triangulate: {len(ul)} left points but {len(ur)} right points")
+        c = np.concatenate([ul, ur], axis=1)  # n x 4: u_l, v_l, u_r, v_r
+        m3, mrow = self._m3, self._mrow  # type: ignore[attr-defined]
+        a = c[:, :, None] * m3[None, :, :3] - mrow[None, :, :3]  # n x 4 x 3
+        b = mrow[None, :, 3] - c * m3[None, :, 3]  # n x 4
+        ata = a.transpose(0, 2, 1) @ a
+        atb = np.einsum("nij,ni->nj", a, b)
+        return _solve_sym3(ata, atb)
+
+    def project(self, points_cam_mm: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        p = np.asarray(points_cam_mm, dtype=np.float64).reshape(-1, 3)
+        pr = p @ self.R.T + self.T
+        return _pinhole(self.left.K, p), _pinhole(self.right.K, pr)
+
+    def rays_to_plane(
+        self, pts_px: FloatArray, side: str, origin: FloatArray, normal: FloatArray
+    ) -> FloatArray:
+        """:func:`ray_plane_points` for this rig's (undistorted) pixels: the same intersection, with the
+        ray directions left unnormalised (the length cancels in the intersection)."""
+        k = self.camera(side).K
+        p = np.asarray(pts_px, dtype=np.float64).reshape(-1, 2)
+        yn = (p[:, 1] - k[1, 2]) / k[1, 1]
+        xn = (p[:, 0] - k[0, 2] - k[0, 1] * yn) / k[0, 0]
+        if side == "left":
+            centre = np.zeros(3)
+            dirs = np.column_stack([xn, yn, np.ones(len(p))])
+        else:
+            r_t = self.R.T
+            centre = -r_t @ self.T
+            dirs = np.column_stack([xn, yn, np.ones(len(p))]) @ r_t.T
+        denom = dirs @ normal
+        denom = np.where(np.abs(denom) < 1e-9, 1e-9, denom)
+        t = ((origin - centre) @ normal) / denom
+        out: FloatArray = centre[None, :] + t[:, None] * dirs
+        return out
 
 
-def ideal_rig(rig: StereoRig) -> StereoRig:
+def _solve_sym3(m: FloatArray, v: FloatArray) -> FloatArray:
+    """Solve n symmetric 3 x 3 systems m x = v (upper triangles read) by their adjugates: ~25 array
+    operations for all of them instead of a LAPACK call per system; a singular one goes to LAPACK, which
+    says so."""
+    a00, a01, a02 = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    a11, a12, a22 = m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if not np.all(np.isfinite(det) & (det != 0.0)):
+        return np.asarray(np.linalg.solve(m, v[..., None])[..., 0], dtype=np.float64)
+    v0, v1, v2 = v[:, 0], v[:, 1], v[:, 2]
+    out: FloatArray = np.column_stack(
+        [
+            (c00 * v0 + c01 * v1 + c02 * v2) / det,
+            (c01 * v0 + c11 * v1 + c12 * v2) / det,
+            (c02 * v0 + c12 * v1 + c22 * v2) / det,
+        ]
+    )
+    return out
+
+
+def _pinhole(k: FloatArray, p: FloatArray) -> FloatArray:
+    x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+    return np.column_stack([k[0, 0] * x + k[0, 1] * y + k[0, 2], k[1, 1] * y + k[1, 2]])
+
+
+_IDEAL: dict[int, tuple[StereoRig, IdealRig]] = {}
+
+
+def ideal_rig(rig: StereoRig) -> IdealRig:
     """The rig's distortion-free twin: same K, R, T, zero distortion, for undistorted pixel coordinates.
 
     Matching runs in undistorted pixels; undistorting every stripe centre once and then using this twin for
@@ -283,7 +613,7 @@ def ideal_rig(rig: StereoRig) -> StereoRig:
     hit = _IDEAL.get(id(rig))
     if hit is not None and hit[0] is rig:
         return hit[1]
-    twin = StereoRig(
+    twin = IdealRig(
         PinholeCamera(rig.left.K, np.zeros(5), rig.left.image_size_px),
         PinholeCamera(rig.right.K, np.zeros(5), rig.right.image_size_px),
         rig.R,
@@ -293,6 +623,44 @@ def ideal_rig(rig: StereoRig) -> StereoRig:
         _IDEAL.clear()
     _IDEAL[id(rig)] = (rig, twin)
     return twin
+
+
+def near_line_pairs(
+    lines: FloatArray, pts: FloatArray, radius_px: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
+    """Every (line, point) pair closer than ``radius_px``: (line index, point index, float32 signed
+    distance), grouped by line (ascending), as ``np.nonzero`` of the dense n x m distance matrix finds them.
+
+    Epipolar lines through a small region are nearly parallel, so with the points sorted by their offset
+    along one line's normal, each line only needs the few points in a window of that offset: the distance
+    to line i differs from the offset by at most |n_i - n_ref| times the points' reach.
+    """
+    n, m = len(lines), len(pts)
+    normals = lines[:, :2]
+    if n * m > 4096:
+        ref, centre = normals[n // 2], pts[m // 2]
+        rel = pts - centre
+        dev = normals - ref
+        reach = math.sqrt(float(np.max(np.einsum("ij,ij->i", rel, rel))))
+        tilt = math.sqrt(float(np.max(np.einsum("ij,ij->i", dev, dev))))
+        slack = (tilt * reach + radius_px) * (1.0 + 1e-6) + 1e-3  # rounding and float32 stay inside
+        if math.isfinite(slack):
+            offset = rel @ ref
+            order = np.argsort(offset)
+            sorted_offset = offset[order]
+            centre_off = normals @ centre + lines[:, 2]  # the line's own offset, negated
+            lo = np.searchsorted(sorted_offset, -slack - centre_off, side="left")
+            counts = np.searchsorted(sorted_offset, slack - centre_off, side="right") - lo
+            total = int(counts.sum())
+            if total <= n * m // 4:
+                rows = np.repeat(np.arange(n, dtype=np.int64), counts)
+                cols = order[np.repeat(lo - (np.cumsum(counts) - counts), counts) + np.arange(total)]
+                d = (np.einsum("ij,ij->i", normals[rows], pts[cols]) + lines[rows, 2]).astype(np.float32)
+                keep = np.abs(d) < radius_px
+                return rows[keep], cols[keep].astype(np.int64), d[keep]
+    d_all = (normals @ pts.T + lines[:, 2:3]).astype(np.float32)  # n x m (px)
+    r_all, c_all = np.nonzero(np.abs(d_all) < radius_px)
+    return r_all.astype(np.int64), c_all.astype(np.int64), d_all[r_all, c_all]
 
 
 def crossings_undistorted(
@@ -309,33 +677,92 @@ def crossings_undistorted(
     """:func:`epipolar_crossings` on undistorted pixels: ``src_und`` in ``from_side``, centres ``und`` in the
     other image, all through the distortion-free ``ideal`` rig. Returns undistorted crossings."""
     n = len(src_und)
-    out = np.full((n, 2), np.nan)
-    counts = np.zeros(n, dtype=np.int64)
     if n == 0 or len(und) < 2:
-        return out, counts
+        return np.full((n, 2), np.nan), np.zeros(n, dtype=np.int64)
+    pairs = _crossing_pairs(ideal, src_und, from_side, und, prior_und, radius_px, prior_radius_px)
+    return _crossings_from_pairs(*pairs, radius_px, cluster_px)
+
+
+def crossings_both_ways(
+    ideal: StereoRig, und_l: FloatArray, und_r: FloatArray, *, radius_px: float = 1.5, cluster_px: float = 5.0
+) -> tuple[tuple[FloatArray, NDArray[np.int64]], tuple[FloatArray, NDArray[np.int64]]]:
+    """(``crossings_undistorted(und_l -> right)``, ``crossings_undistorted(und_r -> left)``): the same
+    results, the per-line arithmetic of both directions done in one pass."""
+    if min(len(und_l), len(und_r)) < 2:
+        return (
+            crossings_undistorted(ideal, und_l, "left", und_r, radius_px=radius_px, cluster_px=cluster_px),
+            crossings_undistorted(ideal, und_r, "right", und_l, radius_px=radius_px, cluster_px=cluster_px),
+        )
+    lines_a, rows_a, wv_a, ux_a, uy_a = _crossing_pairs(ideal, und_l, "left", und_r, None, radius_px, 0.0)
+    lines_b, rows_b, wv_b, ux_b, uy_b = _crossing_pairs(ideal, und_r, "right", und_l, None, radius_px, 0.0)
+    n_a = len(lines_a)
+    out, counts = _crossings_from_pairs(
+        np.vstack([lines_a, lines_b]),
+        np.concatenate([rows_a, rows_b + n_a]),
+        np.concatenate([wv_a, wv_b]),
+        np.concatenate([ux_a, ux_b]),
+        np.concatenate([uy_a, uy_b]),
+        radius_px,
+        cluster_px,
+    )
+    return (out[:n_a], counts[:n_a]), (out[n_a:], counts[n_a:])
+
+
+def _crossing_pairs(
+    ideal: StereoRig,
+    src_und: FloatArray,
+    from_side: str,
+    und: FloatArray,
+    prior_und: FloatArray | None,
+    radius_px: float,
+    prior_radius_px: float,
+) -> tuple[FloatArray, NDArray[np.int64], FloatArray, FloatArray, FloatArray]:
+    """The epipolar lines of ``src_und`` and the centres near each: (lines, line index, weight, u, v)."""
     lines = ideal.epipolar_lines(src_und, from_side)  # n x 3, unit normals
-    # Signed distances of every centre to every line, kept sparse: only centres within radius_px count.
-    d = (lines[:, :2] @ und.T + lines[:, 2:3]).astype(np.float32)  # n x m (px)
-    rows, cols = np.nonzero(np.abs(d) < radius_px)
-    wv = 1.0 - np.abs(d[rows, cols]).astype(np.float64) / radius_px
+    # Signed distances of the centres to the lines, kept sparse: only centres within radius_px count.
+    rows, cols, d = near_line_pairs(lines, und, radius_px)
+    wv = 1.0 - np.abs(d).astype(np.float64) / radius_px
     if prior_und is not None:
         near = np.sum((und[cols] - prior_und[rows]) ** 2, axis=1) <= prior_radius_px**2
         rows, cols, wv = rows[near], cols[near], wv[near]
-    ux, uy = und[cols, 0], und[cols, 1]
+    return lines, rows, wv, und[cols, 0], und[cols, 1]
 
-    def acc(values: FloatArray) -> FloatArray:
-        out_: FloatArray = np.bincount(rows, weights=values, minlength=n).astype(np.float64)
-        return out_
 
-    total = acc(wv)
+def _crossings_from_pairs(
+    lines: FloatArray,
+    rows: NDArray[np.int64],
+    wv: FloatArray,
+    ux: FloatArray,
+    uy: FloatArray,
+    radius_px: float,
+    cluster_px: float,
+) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Each line's crossing with the line fitted to its centres (``rows`` grouped by line): (crossings,
+    counts) as :func:`crossings_undistorted` returns them."""
+    n = len(lines)
+    out = np.full((n, 2), np.nan)
+    # the weighted moments of each line's centres: one grouped sum over the (sorted) line indices
+    terms = np.empty((len(rows), 6))
+    terms[:, 0] = wv
+    terms[:, 1] = wv * ux
+    terms[:, 2] = wv * uy
+    terms[:, 3] = terms[:, 1] * ux
+    terms[:, 4] = terms[:, 2] * uy
+    terms[:, 5] = terms[:, 1] * uy
+    sums = np.zeros((n, 6))
+    support = np.zeros(n, dtype=np.int64)
+    if len(rows):
+        starts = np.flatnonzero(np.concatenate([[True], rows[1:] != rows[:-1]]))
+        sums[rows[starts]] = np.add.reduceat(terms, starts, axis=0)
+        support[rows[starts]] = np.diff(np.append(starts, len(rows)))
+    total = sums[:, 0]
     has = total > 0
     safe = np.where(has, total, 1.0)
-    mx = acc(wv * ux) / safe
-    my = acc(wv * uy) / safe
-    sxx = acc(wv * ux * ux) / safe - mx * mx
-    syy = acc(wv * uy * uy) / safe - my * my
-    sxy = acc(wv * ux * uy) / safe - mx * my
-    support = np.bincount(rows, minlength=n)
+    mx = sums[:, 1] / safe
+    my = sums[:, 2] / safe
+    sxx = sums[:, 3] / safe - mx * mx
+    syy = sums[:, 4] / safe - my * my
+    sxy = sums[:, 5] / safe - mx * my
     # the spread of the centres along the epipolar line tells one crossing from two
     along_x, along_y = -lines[:, 1], lines[:, 0]
     var_along = sxx * along_x**2 + 2 * sxy * along_x * along_y + syy * along_y**2
@@ -380,10 +807,10 @@ def epipolar_crossings(
     cam_other = rig.camera(other_side)
     hits, counts = crossings_undistorted(
         ideal_rig(rig),
-        rig.camera(from_side).undistort_points(pts),
+        undistort_px(rig.camera(from_side), pts),
         from_side,
-        cam_other.undistort_points(other.points_px),
-        prior_und=None if prior_px is None else cam_other.undistort_points(prior_px),
+        undistort_px(cam_other, other.points_px),
+        prior_und=None if prior_px is None else undistort_px(cam_other, prior_px),
         radius_px=radius_px,
         prior_radius_px=prior_radius_px,
         cluster_px=cluster_px,
@@ -430,6 +857,8 @@ def ray_plane_points(
 
     ``rig`` may be the distortion-free twin (:func:`ideal_rig`) with undistorted pixels.
     """
+    if isinstance(rig, IdealRig):
+        return rig.rays_to_plane(pts_px, side, origin, normal)
     rays = rig.camera(side).rays(pts_px)
     if side == "left":
         centre = np.zeros(3)
@@ -452,6 +881,27 @@ def _nearest_px(a: FloatArray, b: FloatArray) -> FloatArray:
     d2 = (a[:, None, 0] - b[None, :, 0]) ** 2 + (a[:, None, 1] - b[None, :, 1]) ** 2
     out: FloatArray = np.sqrt(d2.min(axis=1))
     return out
+
+
+def _grow_links(seed: NDArray[np.bool_], adjacent: NDArray[np.bool_], steps: int) -> NDArray[np.bool_]:
+    """The nodes within ``steps`` links of the ``seed`` nodes (``adjacent``: k x k), breadth first over the
+    few candidates in plain Python."""
+    neighbours: list[list[int]] = [[] for _ in range(len(adjacent))]
+    for i, j in zip(*(idx.tolist() for idx in np.nonzero(adjacent)), strict=True):
+        neighbours[i].append(j)
+    linked = seed.copy()
+    frontier = np.flatnonzero(seed).tolist()
+    for _ in range(steps):
+        grown = []
+        for i in frontier:
+            for j in neighbours[i]:
+                if not linked[j]:
+                    linked[j] = True
+                    grown.append(j)
+        if not grown:
+            break
+        frontier = grown
+    return linked
 
 
 def _own_run_continuations(
@@ -484,8 +934,11 @@ def _own_run_continuations(
     if len(acc_idx) < neighbours or len(cand) == 0:
         return none
     # squared distances, candidates x placed centres (float32: a few hundred x a few hundred)
-    diff = und[cand, None, :].astype(np.float32) - und[None, acc_idx, :].astype(np.float32)
-    d_ca = np.min(diff[:, :, 0] ** 2 + diff[:, :, 1] ** 2, axis=1)
+    und32 = und.astype(np.float32)
+    cand32, acc32 = und32[cand], und32[acc_idx]
+    dx = cand32[:, 0:1] - acc32[None, :, 0]
+    dy = cand32[:, 1:2] - acc32[None, :, 1]
+    d_ca = np.min(dx**2 + dy**2, axis=1)
     keep = d_ca <= reach_px**2
     cand, d_ca = cand[keep], d_ca[keep]
     if len(cand) == 0:
@@ -493,26 +946,24 @@ def _own_run_continuations(
     # linked through the camera's own centres: grow from the placed ones, one link at a time
     dcc = und[cand, None, :] - und[None, cand, :]
     d_cc = dcc[:, :, 0] ** 2 + dcc[:, :, 1] ** 2 <= link_px**2
-    linked = d_ca <= link_px**2
-    for _ in range(int(np.ceil(reach_px / 0.5))):
-        grown = linked | np.any(d_cc[:, linked], axis=1)
-        if np.array_equal(grown, linked):
-            break
-        linked = grown
+    linked = _grow_links(d_ca <= link_px**2, d_cc, int(np.ceil(reach_px / 0.5)))
     cand = cand[linked]
     if len(cand) == 0:
         return none
     placed = ray_plane_points(ideal, und[cand], side, origin, normal)
     acc_pts = pts_mm[acc_idx]
-    dist = np.linalg.norm(placed[:, None, :] - acc_pts[None, :, :], axis=2)
-    near = acc_pts[np.argpartition(dist, neighbours - 1, axis=1)[:, :neighbours]]  # k x neighbours x 3
+    diff3 = placed[:, None, :] - acc_pts[None, :, :]
+    dist2 = np.einsum("kaj,kaj->ka", diff3, diff3)  # squared: the same nearest neighbours
+    near = acc_pts[np.argpartition(dist2, neighbours - 1, axis=1)[:, :neighbours]]  # k x neighbours x 3
     centre = near.mean(axis=1)
-    _, _, vt = np.linalg.svd(near - centre[:, None, :], full_matrices=False)
-    direction = vt[:, 0, :]
+    spread = near - centre[:, None, :]
+    # the principal axis: the top eigenvector of the 3 x 3 scatter (the first right singular vector of the
+    # spread, at half the cost of the SVD; its sign does not matter below)
+    direction = np.linalg.eigh(spread.transpose(0, 2, 1) @ spread)[1][:, :, -1]
     rel = placed - centre
     along = np.einsum("kj,kj->k", rel, direction)
     off = np.linalg.norm(rel - along[:, None] * direction, axis=1)
-    span = np.einsum("knj,kj->kn", near - centre[:, None, :], direction)
+    span = np.einsum("knj,kj->kn", spread, direction)
     beyond = (along > span.max(axis=1)) | (along < span.min(axis=1))
     ok = (off <= tol_mm) & beyond
     return cand[ok], placed[ok]
@@ -584,11 +1035,10 @@ def triangulate_stripes(
     if len(left) < 2 or len(right) < 2:
         return empty_cloud()
     ideal = ideal_rig(rig)
-    und_l = rig.left.undistort_points(left.points_px)
-    und_r = rig.right.undistort_points(right.points_px)
+    und_l = undistort_px(rig.left, left.points_px)
+    und_r = undistort_px(rig.right, right.points_px)
     n_left = len(left)
-    hits_r, n_l = crossings_undistorted(ideal, und_l, "left", und_r)
-    hits_l, n_r = crossings_undistorted(ideal, und_r, "right", und_l)
+    (hits_r, n_l), (hits_l, n_r) = crossings_both_ways(ideal, und_l, und_r)
     ul = np.vstack([und_l, hits_l])
     ur = np.vstack([hits_r, und_r])
     counts = np.concatenate([n_l, n_r])
@@ -600,7 +1050,7 @@ def triangulate_stripes(
     pts[ok] = ideal.triangulate(ul[ok], ur[ok])
     origin, normal, inl = fit_plane(pts[ok], plane_tol_mm)
     dist_inl = np.abs((pts[ok][inl] - origin) @ normal)
-    sigma = float(1.4826 * np.median(dist_inl)) if len(dist_inl) else plane_tol_mm
+    sigma = float(1.4826 * median_f64(dist_inl)) if len(dist_inl) else plane_tol_mm
     tol = float(np.clip(4.0 * sigma, 0.01, plane_tol_mm))
     # 1b. the plane's prediction of every centre's partner (ray -> plane -> other camera)
     seed_und = np.where(from_left[:, None], ul, ur)

@@ -2,7 +2,8 @@
 
 The recording carries everything a measurement depends on (recipe text, config, copies of the calibration
 files, the robot pose at each exposure), so a replay needs no cell. It compares every section with what the
-run measured; on the same software the two agree exactly.
+run measured; on the same software and models they agree to rounding: a refactor that reorders floating-point
+arithmetic may move a value by 1e-12 mm, a real change moves it by far more than ``REPRODUCED_TOL``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from station.run.plan import plan_run
 from station.run.recording import load_recording
 
 COMPARED = ("width_mm", "height_mm", "area_mm2", "offset_mm")
+REPRODUCED_TOL = 1e-6  # mm (mm^2 for the area): a thousandth of a micrometre, rounding only
 
 
 @dataclass
@@ -34,7 +36,7 @@ class ReplayResult:
 
     @property
     def reproduced(self) -> bool:
-        return self.verdicts_match and self.max_abs_diff == 0.0
+        return self.verdicts_match and self.max_abs_diff <= REPRODUCED_TOL
 
 
 def replay(folder: str | Path, measurer: Measurer | None = None, timeout_s: float = 5.0) -> ReplayResult:

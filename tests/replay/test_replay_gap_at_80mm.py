@@ -16,7 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from station.run.replay import replay
+from station.run.replay import REPRODUCED_TOL, replay
 
 REPO = Path(__file__).resolve().parents[2]
 RECORDING = Path(__file__).resolve().parent / "recordings" / "gap-at-80mm"
@@ -30,9 +30,10 @@ def test_replay_reproduces_the_recorded_measurements_exactly() -> None:
     assert [r["section_id"] for r in result.sections] == ["flange:000", "flange:001"]
     assert [r["verdict"] for r in result.sections] == ["OK", "NOK"]
     assert result.verdicts_match
-    assert result.max_abs_diff == 0.0
+    assert result.max_abs_diff <= REPRODUCED_TOL and result.reproduced
     good = result.sections[0]
-    assert 7.0 < good["width_mm"] < 9.0 and good["width_mm"] == good["recorded_width_mm"]
+    assert 7.0 < good["width_mm"] < 9.0
+    assert abs(good["width_mm"] - good["recorded_width_mm"]) <= REPRODUCED_TOL
 
 
 def test_station_replay_cli_reports_reproduction() -> None:
@@ -45,4 +46,4 @@ def test_station_replay_cli_reports_reproduction() -> None:
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads(proc.stdout)
-    assert doc["reproduced"] is True and doc["max_abs_diff"] == 0.0
+    assert doc["reproduced"] is True and doc["max_abs_diff"] <= REPRODUCED_TOL

@@ -160,3 +160,103 @@ def test_iteration_count_is_bounded_and_reported(synthetic) -> None:  # type: ig
     )
     assert res.iterations == 1 and not res.converged
     assert res.stop_threshold_px == pytest.approx(1e-9)
+
+
+def test_batched_and_scalar_box_solvers_equal_the_exact_one() -> None:
+    from station.measure.refine import _box_qp_batch, _box_qp_point
+
+    rng = np.random.default_rng(3)
+    qs, bs, los, his = [], [], [], []
+    for _ in range(300):
+        a = rng.normal(size=(2, 2))
+        q = a @ a.T + 0.2 * np.eye(2)
+        b = rng.normal(0.0, 4.0, 2)
+        lo = rng.normal(0.0, 2.0, 2)
+        qs.append(q)
+        bs.append(b)
+        los.append(lo)
+        his.append(lo + rng.uniform(0.1, 3.0, 2))
+    q, b, lo, hi = (np.array(v) for v in (qs, bs, los, his))
+    batch = _box_qp_batch(q, b, lo, hi)
+    for i in range(len(q)):
+        exact = _box_qp(q[i], b[i], lo[i], hi[i])
+        np.testing.assert_allclose(batch[i], exact, atol=1e-9)
+        k = np.linalg.solve(q[i], b[i])
+        if np.any((k < lo[i]) | (k > hi[i])):
+            qq = (q[i, 0, 0], q[i, 0, 1], q[i, 1, 0], q[i, 1, 1])
+            point = _box_qp_point(qq, (b[i, 0], b[i, 1]), tuple(lo[i]), tuple(hi[i]), (k[0], k[1]))
+            np.testing.assert_allclose(point, exact, atol=1e-9)
+
+
+def _reference_refine(left, right, rig, cnn_l, cnn_r, rms_px, cfg):  # type: ignore[no-untyped-def]
+    """The left/right loop in its plain array form: every line, centroid and point solved afresh."""
+    from station.measure.refine import _lines
+    from station.measure.stripe import block_centroids_px
+
+    sigma = max(cfg.sigma_epipolar_px if cfg.sigma_epipolar_px is not None else rms_px, 0.1)
+    stop = max(rms_px, cfg.stop_floor_px)
+    images, cnn = {"left": left, "right": right}, {"left": cnn_l, "right": cnn_r}
+    local = {s: LocalUndistortion(rig.camera(s), cnn[s]) for s in images}
+    k0 = {s: local[s].base_und for s in images}
+    und = {s: k0[s].copy() for s in images}
+    px = {s: cnn[s].copy() for s in images}
+    fund = {"right": rig.fundamental, "left": rig.fundamental.T}
+    across = np.array([0.0, 1.0])
+
+    def cents(s: str) -> np.ndarray:
+        c = block_centroids_px(images[s], px[s], cfg.half_height_px)
+        out = np.full_like(c, np.nan)
+        good = np.all(np.isfinite(c), axis=1)
+        out[good] = local[s].to_undistorted(np.where(good[:, None], c, px[s]))[good]
+        return out
+
+    iterations = 0
+    for iterations in range(1, cfg.max_iterations + 1):  # noqa: B007
+        moved = 0.0
+        for s, o in (("left", "right"), ("right", "left")):
+            lines, c = _lines(fund[s], und[o]), cents(s)
+            w, h = rig.camera(s).image_size_px
+            lo = np.maximum(k0[s] - cfg.half_height_px, [-0.5, -0.5])
+            hi = np.maximum(np.minimum(k0[s] + cfg.half_height_px, [w - 0.5, h - 0.5]), lo)
+            new = np.array(
+                [
+                    solve_point(
+                        PointProblem(
+                            k0[s][i],
+                            lines[i],
+                            c[i] if np.all(np.isfinite(c[i])) else None,
+                            lo[i],
+                            hi[i],
+                            across,
+                        ),
+                        cfg,
+                        sigma,
+                    )
+                    for i in range(len(c))
+                ]
+            )
+            moved = max(moved, float(np.max(np.linalg.norm(new - und[s], axis=1))))
+            und[s], px[s] = new, local[s].to_distorted(new)
+        epi = [
+            np.abs(np.sum(_lines(fund[s], und[o])[:, :2] * und[s], axis=1) + _lines(fund[s], und[o])[:, 2])
+            for s, o in (("left", "right"), ("right", "left"))
+        ]
+        cen = [np.abs((cents(s) - und[s]) @ across) for s in ("left", "right")]
+        if max(float(np.max(epi)), float(np.nanmax(cen, initial=0.0))) < stop or moved < cfg.move_tol_px:
+            break
+    return px["left"], px["right"], iterations
+
+
+@pytest.mark.parametrize("half_height_px", [8, 2])  # 2: the box binds for most points
+def test_the_loop_equals_its_plain_array_form(synthetic, half_height_px: int) -> None:  # type: ignore[no-untyped-def]
+    rig = synthetic.stereo.rig
+    kl = np.asarray(synthetic.truth["keypoints_left_px"])
+    kr = np.asarray(synthetic.truth["keypoints_right_px"])
+    rng = np.random.default_rng(8)
+    cnn_l, cnn_r = kl + rng.normal(0, 2.5, kl.shape), kr + rng.normal(0, 2.5, kr.shape)
+    cfg = RefineSettings(half_height_px=half_height_px)
+    res = refine_keypoints(synthetic.left, synthetic.right, rig, cnn_l, cnn_r, rms_px=0.1, settings=cfg)
+    ref_l, ref_r, iterations = _reference_refine(synthetic.left, synthetic.right, rig, cnn_l, cnn_r, 0.1, cfg)
+    assert res.iterations == iterations
+    np.testing.assert_allclose(res.left_px, ref_l, atol=1e-7)
+    np.testing.assert_allclose(res.right_px, ref_r, atol=1e-7)

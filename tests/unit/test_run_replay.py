@@ -17,7 +17,7 @@ from station.errors import InputError
 from station.interfaces import FramePair
 from station.measure.bead import bead_height_mm, bead_width_mm
 from station.run.measure import MeasureOutcome
-from station.run.replay import replay
+from station.run.replay import ReplayResult, replay
 from tests.conftest import converging_rig
 from tests.unit.test_run_engine import CAM2TCP, Cell, Harness
 
@@ -73,3 +73,9 @@ def test_replay_notices_a_changed_frame(tmp_path: Path) -> None:
 def test_a_folder_that_is_not_a_recording_is_refused(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="not a recording"):
         replay(tmp_path)
+
+
+def test_rounding_differences_reproduce_and_real_ones_do_not() -> None:
+    assert ReplayResult([], 1e-12, True, []).reproduced  # reordered floating-point arithmetic
+    assert not ReplayResult([], 1e-3, True, []).reproduced  # a micrometre is a real change
+    assert not ReplayResult([], 0.0, False, []).reproduced  # a verdict changed

@@ -209,3 +209,192 @@ def test_single_camera_points_that_the_other_image_contradicts_are_refused() -> 
     # a gap in the other stripe that the point lines up with: the other camera's run stops just short
     gap = np.abs(xs - 120.0) > 3
     assert _consistent_with_other(np.array([[122.0, 50.2]]), other[gap], normals[gap], 0.7).tolist() == [True]
+
+
+# ------------------------------------------------------------------ the fast paths against the plain forms
+
+
+def _reference_centres(image: np.ndarray, roi: tuple[int, int, int, int], axis: str) -> np.ndarray:
+    """Steger on every pixel of the padded ROI with cv2.filter2D and np.median (the straightforward form
+    of extract_centres, which evaluates the Hessian only at candidate pixels)."""
+    import cv2
+
+    from station.measure.stripe import _D1, _D2, _DXY, clip_roi, stripe_width_px
+
+    x1, y1, x2, y2 = clip_roi(roi, image.shape)
+    fwhm, _, noise = stripe_width_px(image[y1 : y2 + 1, x1 : x2 + 1].astype(np.float32), axis)
+    sigma = float(np.clip(fwhm / 2.355, 1.0, 4.0))
+    pad = int(np.ceil(3.0 * sigma)) + 2
+    rx1, ry1, rx2, ry2 = x1, y1, x2, y2
+    x1, y1 = max(0, x1 - pad), max(0, y1 - pad)
+    x2, y2 = min(image.shape[1] - 1, x2 + pad), min(image.shape[0] - 1, y2 + pad)
+    g = cv2.GaussianBlur(image[y1 : y2 + 1, x1 : x2 + 1].astype(np.float32), (0, 0), sigma)
+    gx, gy = cv2.filter2D(g, -1, _D1), cv2.filter2D(g, -1, _D1.T)
+    gxx, gyy, gyx = cv2.filter2D(g, -1, _D2), cv2.filter2D(g, -1, _D2.T), cv2.filter2D(g, -1, _DXY)
+    lam = 0.5 * (gxx + gyy) - np.sqrt((0.5 * (gxx - gyy)) ** 2 + gyx**2)
+    nx, ny = gyx, lam - gxx
+    alt = np.abs(nx) + np.abs(ny) < 1e-9
+    nx, ny = np.where(alt, lam - gyy, nx), np.where(alt, gyx, ny)
+    norm = np.hypot(nx, ny)
+    norm = np.where(norm > 0, norm, 1.0)
+    nx, ny = nx / norm, ny / norm
+    curv = gxx * nx * nx + 2.0 * gyx * nx * ny + gyy * ny * ny
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -(gx * nx + gy * ny) / curv
+    line_bg = np.median(g, axis=0)[None, :] if axis == "columns" else np.median(g, axis=1)[:, None]
+    contrast = g - np.minimum(line_bg, float(np.median(g)))
+    st2 = (fwhm / 2.355) ** 2 + sigma**2
+    reach = int(np.ceil(1.5 * np.sqrt(st2)))
+    local_max = cv2.dilate(contrast, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8))
+    ok = (lam < -np.maximum(contrast, 0.0) / (3.0 * st2)) & (curv < 0) & (np.abs(t * nx) <= 0.5)
+    ok &= (
+        (np.abs(t * ny) <= 0.5)
+        & (contrast >= 3.0)
+        & (contrast >= 2.0 * noise)
+        & (contrast >= 0.55 * local_max)
+    )
+    ok[:2, :] = ok[-2:, :] = False
+    ok[:, :2] = ok[:, -2:] = False
+    inside = np.zeros_like(ok)
+    inside[ry1 - y1 : ry2 - y1 + 1, rx1 - x1 : rx2 - x1 + 1] = True
+    rows, cols = np.nonzero(ok & inside)
+    pts = np.column_stack(
+        [cols + t[rows, cols] * nx[rows, cols] + x1, rows + t[rows, cols] * ny[rows, cols] + y1]
+    )
+    return pts[np.argsort(pts[:, 0] if axis == "columns" else pts[:, 1], kind="stable")]
+
+
+@pytest.mark.parametrize(("angle_deg", "axis"), [(5.0, "columns"), (35.0, "columns"), (70.0, "rows")])
+def test_candidate_only_hessian_gives_the_full_image_centres(angle_deg: float, axis: str) -> None:
+    img, _, _ = line_image(angle_deg, 0.3, noise=3.0, seed=5)
+    roi = (20, 15, 140, 105)
+    curve = extract_centres(img, roi, axis=axis)
+    ref = _reference_centres(img, roi, axis)
+    assert len(curve) == len(ref) > 20
+    np.testing.assert_allclose(curve.points_px, ref, atol=1e-4)
+
+
+def test_fast_width_and_medians_equal_numpy() -> None:
+    from station.measure.stripe import (
+        _median_all,
+        _median_along_axis0,
+        _median_u8,
+        _stripe_width_u8,
+        median_f64,
+        stripe_width_px,
+    )
+
+    rng = np.random.default_rng(2)
+    for shape in ((9, 31), (10, 40), (33, 8)):
+        img, _, _ = line_image(10.0, 0.0, noise=4.0, seed=shape[0], size=(max(shape[0], 40), 160))
+        sub = img[: shape[0], : shape[1]]
+        for axis in ("columns", "rows"):
+            fwhm, _, noise = stripe_width_px(sub.astype(np.float32), axis)
+            assert _stripe_width_u8(sub, axis) == (fwhm, noise)
+        f32 = rng.random(shape).astype(np.float32)
+        assert np.array_equal(_median_along_axis0(f32), np.median(f32, axis=0))
+        assert np.array_equal(_median_along_axis0(sub), np.median(sub.astype(np.float32), axis=0))
+        assert _median_all(f32) == float(np.median(f32))
+        assert median_f64(f32.astype(np.float64)) == float(np.median(f32.astype(np.float64)))
+        small = rng.integers(0, 256, shape).astype(np.uint8)
+        assert _median_u8(small) == np.median(small.astype(np.float32))
+        assert _median_u8(small[:, 1:]) == np.median(small[:, 1:].astype(np.float32))
+
+
+def test_block_centroids_remember_cells_without_changing_results() -> None:
+    from station.measure.stripe import BlockCentroids
+
+    img, _, _ = line_image(20.0, 0.0, noise=2.0)
+    rng = np.random.default_rng(4)
+    for axis in ("columns", "rows"):
+        cached = BlockCentroids(img, 8, axis=axis)
+        for _ in range(30):
+            pts = rng.uniform([-3.0, -3.0], [163.0, 123.0], (6, 2))
+            pts[0] = np.nan
+            pts[1] = np.round(pts[1]) + 0.5  # half-integers round to even, as np.round
+            fresh = BlockCentroids(img, 8, axis=axis)(pts)
+            np.testing.assert_array_equal(cached(pts), fresh)
+            np.testing.assert_array_equal(block_centroids_px(img, pts, 8, axis=axis), fresh)
+
+
+def test_near_line_pairs_equal_the_dense_distance_matrix() -> None:
+    from station.measure.stripe import near_line_pairs
+
+    rng = np.random.default_rng(7)
+    for n, m, spread in ((300, 250, 0.02), (200, 400, 0.3), (40, 30, 0.05), (150, 150, 3.0)):
+        angle = rng.uniform(0.0, np.pi) + rng.normal(0.0, spread, n)
+        normals = np.column_stack([np.cos(angle), np.sin(angle)])
+        pts = np.column_stack([rng.uniform(0, 400, m), rng.uniform(0, 60, m)])
+        lines = np.column_stack([normals, -np.sum(normals * rng.uniform(0, 400, (n, 2)), axis=1)])
+        rows, cols, d = near_line_pairs(lines, pts, 1.5)
+        assert np.all(np.diff(rows) >= 0)  # grouped by line
+        srt = np.lexsort((cols, rows))
+        dense = (lines[:, :2] @ pts.T + lines[:, 2:3]).astype(np.float32)
+        r2, c2 = np.nonzero(np.abs(dense) < 1.5)
+        np.testing.assert_array_equal(rows[srt], r2)
+        np.testing.assert_array_equal(cols[srt], c2)
+        np.testing.assert_allclose(d[srt], dense[r2, c2], atol=1e-4)
+
+
+def test_fast_undistortion_projection_and_ideal_rig_match_the_geometry() -> None:
+    from station.geometry import PinholeCamera, StereoRig
+    from station.measure.stripe import ideal_rig, project_px, undistort_px
+
+    rig, _ = synthetic_rig()
+    k = rig.left.K
+    lens = PinholeCamera(k, np.array([-0.2, 0.1, 1e-3, -5e-4, 0.02]), rig.left.image_size_px)
+    distorted = StereoRig(lens, PinholeCamera(rig.right.K, lens.dist, rig.right.image_size_px), rig.R, rig.T)
+    rng = np.random.default_rng(9)
+    w, h = lens.image_size_px
+    px = rng.uniform([0.0, 0.0], [w, h], (200, 2))
+    from station.measure.stripe import _fast_undistort_ok
+
+    wide = PinholeCamera(
+        np.array([[600.0, 0.0, 640.0], [0.0, 600.0, 512.0], [0.0, 0.0, 1.0]]), np.array([-0.1, 0.1])
+    )
+    assert _fast_undistort_ok(distorted.left) and not _fast_undistort_ok(wide)  # OpenCV's loop, checked
+    for cam in (distorted.left, distorted.right, rig.left, wide):
+        np.testing.assert_allclose(undistort_px(cam, px), cam.undistort_points(px), atol=1e-8)
+    depth = float(np.linalg.norm(rig.T)) * 3.0
+    pts = np.column_stack(
+        [rng.uniform(-20, 20, 50), rng.uniform(-20, 20, 50), rng.uniform(0.8, 1.2, 50) * depth]
+    )
+    for r in (rig, distorted):
+        for fast, expected in zip(project_px(r, pts), r.project(pts), strict=True):
+            np.testing.assert_allclose(fast, expected, atol=1e-8)
+    ideal = ideal_rig(distorted)
+    plain = StereoRig(ideal.left, ideal.right, ideal.R, ideal.T)
+    ul, ur = plain.project(pts)
+    np.testing.assert_allclose(ideal.triangulate(ul, ur), plain.triangulate(ul, ur), atol=1e-8)
+    for side in ("left", "right"):
+        np.testing.assert_allclose(ideal.epipolar_lines(ul, side), plain.epipolar_lines(ul, side), atol=1e-10)
+    for fast, slow in zip(ideal.project(pts), plain.project(pts), strict=True):
+        np.testing.assert_allclose(fast, slow, atol=1e-9)
+    origin, normal = pts[0], np.array([0.0, 0.6, 0.8])
+    from station.measure.stripe import ray_plane_points
+
+    for side, uv in (("left", ul), ("right", ur)):
+        plain_rays = plain.camera(side).rays(uv)
+        centre = np.zeros(3) if side == "left" else -plain.R.T @ plain.T
+        dirs = plain_rays if side == "left" else plain_rays @ plain.R
+        t = ((origin - centre) @ normal) / (dirs @ normal)
+        np.testing.assert_allclose(
+            ray_plane_points(ideal, uv, side, origin, normal), centre + t[:, None] * dirs, atol=1e-8
+        )
+
+
+def test_crossings_both_ways_equal_the_two_one_way_calls(pair) -> None:  # type: ignore[no-untyped-def]
+    from station.measure.stripe import crossings_both_ways, crossings_undistorted, ideal_rig, undistort_px
+
+    rig = pair.stereo.rig
+    left, right = extract_centres(pair.left), extract_centres(pair.right)
+    und_l, und_r = undistort_px(rig.left, left.points_px), undistort_px(rig.right, right.points_px)
+    ideal = ideal_rig(rig)
+    (hits_r, n_l), (hits_l, n_r) = crossings_both_ways(ideal, und_l, und_r)
+    one_r, c_l = crossings_undistorted(ideal, und_l, "left", und_r)
+    one_l, c_r = crossings_undistorted(ideal, und_r, "right", und_l)
+    assert np.sum(n_l == 1) > 20
+    np.testing.assert_array_equal(n_l, c_l)
+    np.testing.assert_array_equal(n_r, c_r)
+    np.testing.assert_allclose(hits_r, one_r, atol=1e-9)
+    np.testing.assert_allclose(hits_l, one_l, atol=1e-9)
