@@ -21,6 +21,7 @@ can follow a tilted or curved stripe with column tiles instead of one rectangle 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -98,7 +99,8 @@ def find_stripe_band(image: NDArray[np.uint8], settings: BandSettings | None = N
     threshold = median + max(cfg.sigma_k * sigma, cfg.min_contrast_grey)
     if threshold >= 255.0:
         return None  # a saturated or very noisy frame: nothing can stand out as a stripe
-    grouped = _group_any(image > threshold)
+    # x > t is x > floor(t) for integer x: a uint8 comparison, 10x cheaper than numpy's float one
+    grouped = _group_any(image > np.uint8(max(0, math.floor(threshold))))
     mask = grouped[:-1] & grouped[1:]  # two rows in a row: speckle is one pixel tall
     rows_any = np.nonzero(mask.any(axis=1))[0]
     if rows_any.size == 0:

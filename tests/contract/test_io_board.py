@@ -83,11 +83,13 @@ def test_close_switches_the_laser_off(emulator: IOBoardEmulator) -> None:
 
 
 def test_detach_leaves_the_laser_to_the_watchdog(emulator: IOBoardEmulator) -> None:
-    board = SerialIOBoard(emulator.url, heartbeat_ms=50, watchdog_ms=200)
+    # A 1 s watchdog: "still on right after detach" must not depend on the test process being scheduled
+    # within the watchdog period on a loaded CI machine.
+    board = SerialIOBoard(emulator.url, heartbeat_ms=50, watchdog_ms=1000)
     board.set_laser(True, 100.0)
     board.detach()  # what `station io laser on` does before the process exits
     assert emulator.laser_on
-    assert wait_until(lambda: not emulator.laser_on, timeout_s=3.0)
+    assert wait_until(lambda: not emulator.laser_on, timeout_s=5.0)
     assert emulator.watchdog_trips and "watchdog" in emulator.faults
 
 

@@ -303,3 +303,22 @@ def test_detect_in_the_whole_image_is_detect_and_moves_the_blocks() -> None:
     local = find_stripe_band(np.ascontiguousarray(image[y1:, x1:]))
     assert local is not None and local.blocks is not None
     np.testing.assert_array_equal(moved.blocks, local.blocks + np.array([x1, x1, y1, y1]))
+
+
+@pytest.mark.parametrize(("stripe_grey", "found"), [(73, False), (74, True)])
+def test_stripe_pixels_lie_strictly_above_a_fractional_noise_floor(stripe_grey: int, found: bool) -> None:
+    rng = np.random.default_rng(3)
+    image = rng.choice(np.array([48, 50, 52], np.uint8), size=(120, 160), p=[0.3, 0.4, 0.3])
+    image[60:63, 20:140] = stripe_grey  # noise floor: median 50 + 8 x 1.4826 x MAD 2 = 73.72
+    band = find_stripe_band(image)
+    assert (band is not None) == found
+    if band is not None:
+        assert band.threshold_grey == pytest.approx(50 + 8 * 1.4826 * 2)
+        assert (band.row0, band.row1, band.col0, band.col1) == (60, 62, 20, 139)
+
+
+def test_shipped_settings_scan_every_window_a_bead_can_need() -> None:
+    """cascade.json's max_size_px keeps the levels whose window is up to 2 x the widest bead (250 px)."""
+    settings = read_settings(default_model_dir())
+    assert settings["max_size_px"] is None or settings["max_size_px"] >= 2 * 250
+    assert Cascade().max_size_px == settings["max_size_px"]

@@ -126,7 +126,14 @@ def test_rnet_and_onet_run_once_per_image_on_one_batch(
         calls.append((id(self), batch.shape))
         return real(self, batch)
 
+    real_heads = mtcnn._Net.run_heads
+
+    def spy_heads(self: Any, batch: np.ndarray) -> np.ndarray:
+        calls.append((id(self), batch.shape))
+        return real_heads(self, batch)
+
     monkeypatch.setattr(mtcnn._Net, "run", spy)
+    monkeypatch.setattr(mtcnn._Net, "run_heads", spy_heads)  # P-Net (merged heads)
     image = np.random.default_rng(0).integers(0, 255, (60, 80), dtype=np.uint8)
     found = cascade.detect(image)
     n_levels = len(pyramid_scales(60, 80, 24, 0.709))
@@ -207,3 +214,28 @@ def test_detection_serialises_to_the_cli_document(constant_mono: Path) -> None:
     doc = det.to_dict()
     assert sorted(doc) == ["box", "landmarks", "score"]
     assert len(doc["landmarks"]) == 5 and all(len(p) == 2 for p in doc["landmarks"])
+
+
+def test_max_size_skips_the_levels_whose_window_is_larger(
+    constant_mono: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    windows: list[int] = []
+    real = mtcnn._Net.run_heads
+
+    def spy(self: Any, batch: np.ndarray) -> np.ndarray:
+        windows.append(batch.shape[2])
+        return real(self, batch)
+
+    monkeypatch.setattr(mtcnn._Net, "run_heads", spy)
+    image = np.full((120, 160), 60, np.uint8)
+    scales = pyramid_scales(120, 160, 24, 0.709)
+    Cascade(constant_mono, min_size_px=24).stage1(image)
+    assert len(windows) == len(scales)  # default: every level (MTCNN as published)
+    windows.clear()
+    capped = Cascade(constant_mono, min_size_px=24, max_size_px=50)
+    boxes = capped.stage1(image)
+    assert len(windows) == sum(12 / s <= 50 for s in scales) < len(scales)
+    assert windows == [int(np.ceil(120 * s)) for s in scales[: len(windows)]]
+    assert len(boxes) > 0
+    with pytest.raises(InputError):
+        Cascade(constant_mono, min_size_px=24, max_size_px=20)

@@ -37,9 +37,12 @@ def test_reflatten_moves_whc_order_to_chw() -> None:
     c, h, w = 2, 3, 4
     feat = torch.arange(c * h * w, dtype=torch.float32).reshape(1, c, h, w)
     whc = feat.permute(0, 3, 2, 1).flatten(1)  # what the ports flatten
-    weight = torch.randn(5, c * h * w)
-    np.testing.assert_allclose(
-        (feat.flatten(1) @ reflatten_fc(weight, c, h, w).T).numpy(), (whc @ weight.T).numpy(), rtol=1e-5
+    weight = torch.randn(5, c * h * w, generator=torch.Generator().manual_seed(0))
+    np.testing.assert_allclose(  # the same products summed in another order: float32 rounding only
+        (feat.flatten(1) @ reflatten_fc(weight, c, h, w).T).numpy(),
+        (whc @ weight.T).numpy(),
+        rtol=1e-5,
+        atol=1e-4,
     )
 
 

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import onnxruntime as ort
+import pytest
 
-from station.measure.mtcnn import Cascade, default_model_dir
+from simulators.optics import render_random_section
+from station.measure.mtcnn import Cascade, _Net, default_model_dir, tune_graph
 
 
 def test_shipped_models_follow_the_contract() -> None:
@@ -38,3 +41,78 @@ def test_shipped_folder_has_settings_and_provenance() -> None:
     assert cascade.channels == 1
     assert cascade.min_size_px == json.loads((folder / "cascade.json").read_text())["min_size_px"]
     assert isinstance(cascade.detect(np.zeros((96, 128), np.uint8)), list)
+
+
+# ------------------------------------------------------------------------------ tuned graphs (speed)
+def _op_types(model: bytes) -> list[str]:
+    import onnx
+
+    return [n.op_type for n in onnx.load_from_string(model).graph.node]
+
+
+@pytest.mark.parametrize("stage", ["pnet", "rnet", "onet"])
+def test_tuned_sessions_give_the_model_files_outputs_bit_for_bit(stage: str) -> None:
+    path = default_model_dir() / f"{stage}.onnx"
+    plain = _Net(path, 1, tune=False)
+    tuned = _Net(path, 1, landmarks=stage == "onet", heads=stage == "pnet")
+    model = tune_graph(
+        path.read_bytes(), () if stage == "onet" else ("landmarks",), merge_heads=stage == "pnet"
+    )
+    ops = _op_types(model)
+    assert "PRelu" not in ops and "PRelu" in _op_types(path.read_bytes())  # the rewrite happened ...
+    assert ("Softmax" in ops) == (stage != "pnet")  # ... and P-Net's map-wide Softmax is gone
+    assert tuned.has_heads == (stage == "pnet") and tuned.has_landmarks == (stage == "onet")
+    rng = np.random.default_rng(7)
+    shape = (1, 1, 57, 83) if stage == "pnet" else (40, 1, *(2 * [24 if stage == "rnet" else 48]))
+    for spread in (0.3, 1.0, 3.0):  # mostly negative pre-activations ... to both signs
+        batch = (rng.standard_normal(shape) * spread - 0.5).astype(np.float32)
+        want, got = plain.run(batch), tuned.run(batch)
+        for a, b in zip(want, got, strict=False):  # P-/R-Net: landmarks dropped from the tuned session
+            np.testing.assert_array_equal(a, b)
+
+
+def test_tuned_pnet_stage_gives_the_plain_sessions_boxes_exactly() -> None:
+    """Merged heads, the logit pre-filter and the one Softmax run keep P-Net's candidates exactly."""
+    cascade = Cascade()
+    plain = Cascade()
+    plain.pnet = _Net(default_model_dir() / "pnet.onnx", 1, tune=False)
+    assert cascade.pnet.has_heads and not plain.pnet.has_heads
+    for seed in (3, 4):
+        image = render_random_section(seed).left
+        integral = cv2.integral(image)
+        want = plain.stage1(image, True, integral)
+        got = cascade.stage1(image, True, integral)
+        assert len(want) > 0
+        np.testing.assert_array_equal(got, want)
+
+
+def test_softmax_model_runs_the_rows_alone() -> None:
+    net = _Net(default_model_dir() / "pnet.onnx", 1, heads=True)
+    logits = np.array([[0.0, 0.0], [1.0, -1.0], [-30.0, 30.0]], np.float32)
+    prob = net.softmax(logits)
+    np.testing.assert_allclose(prob[:, 1], [0.5, 1 / (1 + np.e**2), 1.0], rtol=1e-6)
+    np.testing.assert_array_equal(net.softmax(logits[1:2]), prob[1:2])
+    assert net.softmax(np.zeros((0, 2), np.float32)).shape == (0, 2)
+
+
+def test_tune_graph_rejects_what_is_not_a_model() -> None:
+    with pytest.raises(ValueError):
+        tune_graph(b"\x0f\x01")
+
+
+def test_rnet_channels_are_padded_to_the_blocked_layout_with_the_same_bits() -> None:
+    import onnx
+    from onnx import numpy_helper
+
+    path = default_model_dir() / "rnet.onnx"
+    padded = onnx.load_from_string(tune_graph(path.read_bytes(), ("landmarks",), pad_channels=True))
+    weights = {i.name: numpy_helper.to_array(i) for i in padded.graph.initializer}
+    convs = [n for n in padded.graph.node if n.op_type == "Conv"]
+    w1, w2 = weights[convs[0].input[1]], weights[convs[1].input[1]]
+    assert w1.shape[0] == 32 and w2.shape[1] == 32  # 28 filters + 4 zero ones, and their zero weights
+    assert not w1[28:].any() and not w2[:, 28:].any()
+    plain = _Net(path, 1, tune=False)
+    fast = _Net(path, 1, landmarks=False)
+    batch = np.random.default_rng(11).standard_normal((33, 1, 24, 24)).astype(np.float32)
+    for a, b in zip(plain.run(batch), fast.run(batch), strict=False):
+        np.testing.assert_array_equal(a, b)
