@@ -6,12 +6,16 @@ section is two-dimensional: a robust plane fit gives in-plane coordinates (s alo
 toe towards the right one, r perpendicular to it towards the cameras). The substrate on both sides of the
 bead is fitted by one line (the two sides are collinear on a flat part), the height above it is computed
 for every stripe point, and each toe is where the bead flank meets the substrate: the flank band between a
-noise-derived floor and 50 % of the height is fitted with s as a quadratic in height, evaluated at height 0
-(exact to second order for parabolic, elliptic and circular caps, whose toes have finite contact angles).
+noise-derived floor and 40 % of the height is fitted with s as a quadratic in height, evaluated at height 0
+(exact to second order for parabolic, elliptic and circular caps, whose toes have finite contact angles),
+where the band shows that curvature above its own scatter, else with a line: the laser speckle makes the
+measured flank wavy, and a quadratic fitted to a wave swings its toe by a tenth of a millimetre from frame to
+frame (``_fit_toe``).
 Where the stripe breaks off between flank and substrate (black glue's dark flank, a flank too steep for the
 cameras), the toe is where the stripe resumes on the substrate (``substrate_end_toe``): the substrate's
 stripe runs up to the bead's edge, and that is the renderer's and DESIGN.md's toe.
-The apex is the point farthest from the chord D-E, located to sub-sample with a local parabola.
+The apex is the top of the profile above the chord D-E: found on a running median (glints on glossy glue
+are single points above the crown) and placed by a robust quadratic over the whole crown (``apex_point``).
 """
 
 from __future__ import annotations
@@ -32,7 +36,10 @@ class ToeSettings:
     substrate_degree: int = 1
     band_low_sigmas: float = 4.0  # the flank band starts this many noise sigmas above the substrate ...
     band_low_fraction: float = 0.04  # ... or at this fraction of the bead height, whichever is higher
-    band_high_fraction: float = 0.5
+    band_high_fraction: float = 0.4
+    # the flank is fitted as s quadratic in height only where its curvature stands this many standard errors
+    # above the fit's noise; else a line (the speckle's waviness makes a quadratic's extrapolation swing)
+    curvature_sigmas: float = 5.0
     blur_mm: float = 0.1  # image blur (stripe width + smoothing) in the section plane; the pipeline sets it
     # Inside a gap between flank and substrate: "substrate" (where the stripe resumes on the substrate, the
     # data's own toe), "seed" (the refined cascade point, clamped to the gap) or "flank" (extrapolation).
@@ -41,7 +48,7 @@ class ToeSettings:
     gap_min_blurs: float = 1.2  # ... and than this many blurs is a gap, if it ends on the substrate
     long_gap_mm: float = 0.25  # longer than this and than ...
     long_gap_blurs: float = 2.5  # ... this many blurs, it may end up to 3 band floors above it (blur)
-    gap_end_steps: float = 1.0  # the toe lies this many point spacings inward of the substrate end of a gap
+    gap_end_steps: float = 0.5  # the toe lies this many point spacings inward of the substrate end of a gap
     steep_landing: bool = True  # a flank that drops through the fit band between two samples lands at its toe
     exclusion_blurs: float = 1.5  # flank points nearer the toe than this many blurs are rounded by the blur
     min_side_mm: float = 0.4  # a substrate side shorter than this is "not visible"
@@ -49,6 +56,20 @@ class ToeSettings:
     # a point this much lower than the profile on both sides within ghost_reach_mm is a ghost (ghost_points)
     ghost_drop_mm: float = 0.1
     ghost_reach_mm: float = 0.06
+    # a flank's foot (its first point on the substrate) is confirmed only if the flank does not rise again
+    # above the band within this distance outward: a short run of low points inside a flank is a reflection
+    foot_confirm_mm: float = 0.25
+    foot_confirm_points: int = 3  # ... with at least this many points (a spike of one or two is an outlier)
+    # the bead: a running median over this much stripe finds it (a narrower cluster of reflections cannot)
+    apex_zone_mm: float = 0.3
+    apex_zone_reach_mm: float = 1.0  # ... the moving average's highest point within this of it is its top
+    # the apex: a running median of this many points finds the crown's top (a glint does not make one) and
+    # a quadratic fitted to the crown (the run of points within this fraction of the height of the top, at
+    # least apex_reach_mm either side), refitted without points off it by apex_clip_sigmas, places it
+    apex_median_points: int = 7
+    apex_top_fraction: float = 0.15
+    apex_reach_mm: float = 0.5
+    apex_clip_sigmas: float = 3.0
 
 
 @dataclass
@@ -105,11 +126,50 @@ def _polyfit(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
     return coef
 
 
-def _fit_toe(s_band: FloatArray, h_band: FloatArray, floor: float) -> float | None:
-    if len(s_band) >= 6 and float(np.ptp(h_band)) > 4.0 * floor:
-        return float(np.polyval(np.polyfit(h_band, s_band, 2), 0.0))
-    if len(s_band) >= 2 and float(np.ptp(h_band)) > 0.0:
-        return float(np.polyval(np.polyfit(h_band, s_band, 1), 0.0))
+def _fit_toe(
+    s_band: FloatArray, h_band: FloatArray, floor: float, curvature_sigmas: float = 5.0
+) -> float | None:
+    """s at height 0 of the flank band: s as a quadratic in h where the band shows its curvature, else a line.
+
+    A cap's flank is curved (the quadratic is exact to second order for parabolic, elliptic and circular
+    caps), but the speckle makes the measured flank wavy over a few tenths of a millimetre, and a quadratic
+    fitted to a wave extrapolates to the substrate with a swing of a tenth of a millimetre from one frame to
+    the next. So the quadratic term is kept only when it stands ``curvature_sigmas`` standard errors clear
+    of the band's own scatter; a line through a wavy band is the steadier estimate of where it lands.
+    """
+    n = len(s_band)
+    span = float(np.ptp(h_band)) if n else 0.0
+    if n < 2 or span <= 0.0:
+        return None
+    if n >= 6 and span > 4.0 * floor:
+        design = np.column_stack([h_band**2, h_band, np.ones(n)])
+        coef, *_ = np.linalg.lstsq(design, s_band, rcond=None)
+        res = s_band - design @ coef
+        var = float(res @ res) / max(n - 3, 1)
+        se = float(np.sqrt(max(var * float(np.linalg.pinv(design.T @ design)[0, 0]), 1e-30)))
+        if abs(float(coef[0])) > curvature_sigmas * se:
+            return float(coef[2])
+    return float(np.polyval(np.polyfit(h_band, s_band, 1), 0.0))
+
+
+def foot_index(
+    s: FloatArray, h: FloatArray, *, floor: float, high: float, confirm_mm: float, confirm_points: int = 3
+) -> int | None:
+    """The flank's foot: the first point (from the apex outwards) under ``floor`` that the flank does not
+    rise back from, with ``confirm_points`` points above ``high`` within ``confirm_mm`` outward.
+
+    Glossy glue's reflections can put a short run of points at about the substrate's height in a hole of
+    the flank (the stripe mirrored onto the substrate and triangulated into the laser plane); wider than
+    ``ghost_points`` reaches, such a run became the foot and put the toe a millimetre inside the bead in one
+    frame of ten. The substrate beyond a real foot stays low.
+    """
+    under = np.nonzero(h < floor)[0]
+    if confirm_mm <= 0.0:
+        return int(under[0]) if len(under) else None
+    for f in under:
+        beyond = np.nonzero(np.abs(s[f:] - s[f]) <= confirm_mm)[0] + f
+        if int(np.sum(h[beyond] > high)) < confirm_points:
+            return int(f)
     return None
 
 
@@ -123,19 +183,23 @@ def _flank_toe(
     blur_mm: float,
     exclusion_blurs: float = 3.0,
     landing: bool = False,
+    curvature_sigmas: float = 5.0,
+    confirm_mm: float = 0.0,
+    confirm_points: int = 3,
 ) -> float | None:
     """s where the flank reaches height 0, for one side of the apex.
 
     ``s``/``h`` run from the apex outwards. The foot is the first point under ``floor`` (the substrate
     noise). The image blur rounds the corner between flank and substrate within about 3 ``blur_mm`` of
-    it, so the flank is fitted (s as a quadratic in h, a line with few points) on the band between ``low``
+    it, so the flank is fitted (s as a quadratic in h where the band shows curvature, else a line:
+    ``_fit_toe``) on the band between ``low``
     and ``high`` that lies farther than that from the current toe estimate, and extrapolated to h = 0; the
     estimate is iterated from the foot. The toe stays between the fitted band and the foot.
     """
-    under = np.nonzero(h < floor)[0]
-    if len(under) == 0:
+    found = foot_index(s, h, floor=floor, high=high, confirm_mm=confirm_mm, confirm_points=confirm_points)
+    if found is None:
         return None
-    foot = int(under[0])
+    foot = found
     s_foot = float(s[foot])
     tops = np.nonzero(h[:foot] > high)[0]
     start = int(tops[-1]) + 1 if len(tops) else 0
@@ -157,7 +221,7 @@ def _flank_toe(
     for _ in range(4):
         far = np.hypot(s[flank] - toe, h[flank]) >= exclusion_blurs * blur_mm
         band = flank[far] if np.sum(far) >= 2 else flank[: max(2, len(flank) // 2)]
-        new = _fit_toe(s[band], h[band], floor)
+        new = _fit_toe(s[band], h[band], floor, curvature_sigmas)
         if new is None:
             break
         inner = float(s[band[-1]])
@@ -196,20 +260,22 @@ def ghost_points(s: FloatArray, h: FloatArray, *, reach_mm: float, drop_mm: floa
     return out
 
 
-def substrate_end_toe(s: FloatArray, g: int, *, steps: float = 1.0) -> float:
+def substrate_end_toe(s: FloatArray, g: int, *, steps: float = 0.5) -> float:
     """The toe of a flank whose stripe breaks off before the substrate: where the stripe resumes on the
     substrate, moved ``steps`` point spacings back towards the bead.
 
     ``s`` runs from the apex outwards and the gap lies between samples ``g`` and ``g + 1``. The stripe on the
     substrate runs up to the bead's edge (black glue swallows the laser on the flank; a flank too steep for
     the cameras leaves the same hole), so the first substrate point after the gap is the last stripe sample
-    before the edge: the edge itself lies between it and the next, unseen, sample. The cloud interleaves
-    the two cameras' centres, so its median spacing is about half a pixel's footprint and one spacing is
-    the expected half-sample offset. No seed is needed, so the toe is the data's in a one-sided detection too.
+    before the edge: the edge itself lies between it and the next, unseen, sample. The spacing is the mean
+    over the next 16 points (their span over their count): the cloud interleaves the two cameras' centres,
+    often in near-coincident pairs, so the median of single steps flips between the pairs' offset and a
+    pixel's footprint from one frame to the next, and so did the toe. No seed is needed, so the toe is the
+    data's in a one-sided detection too.
     """
     s_sub = float(s[g + 1])
-    after = s[g + 1 : g + 9]
-    spacing = float(np.median(np.abs(np.diff(after)))) if len(after) >= 3 else 0.0
+    after = s[g + 1 : g + 17]
+    spacing = float(abs(after[-1] - after[0]) / (len(after) - 1)) if len(after) >= 4 else 0.0
     inward = float(np.sign(s[g] - s[g + 1]))
     return s_sub + inward * steps * spacing
 
@@ -304,6 +370,16 @@ def analyse_section(
     k_smooth = 5 if len(height) >= 15 else 1
     smooth = np.convolve(height, np.ones(k_smooth) / k_smooth, mode="same")
     i_apex = int(np.argmax(smooth))
+    if len(height) >= 15:
+        # A cluster of a few reflections high above the substrate (glossy glue mirrors the stripe upwards
+        # too) can outweigh the crown in a short moving average and become the apex of nothing. A running
+        # median over apex_zone_mm of stripe cannot be won by a cluster narrower than half of it: it finds
+        # the bead, and the apex is the moving average's top within apex_zone_reach_mm of it.
+        spacing = max(float(np.median(np.diff(s))), 1e-6)
+        k_zone = int(np.clip(round(cfg.apex_zone_mm / spacing), 5, 41))
+        i_zone = int(np.argmax(_running_median(height, k_zone)))
+        around = np.nonzero(np.abs(s - s[i_zone]) <= cfg.apex_zone_reach_mm)[0]
+        i_apex = int(around[np.argmax(smooth[around])])
     h_max = float(smooth[i_apex])
     if h_max < max(6.0 * noise, 0.03):
         # Flat where the stripe was seen. If the seed's bead zone is mostly without stripe (black glue
@@ -340,6 +416,9 @@ def analyse_section(
             blur_mm=cfg.blur_mm,
             exclusion_blurs=cfg.exclusion_blurs,
             landing=cfg.steep_landing,
+            curvature_sigmas=cfg.curvature_sigmas,
+            confirm_mm=cfg.foot_confirm_mm,
+            confirm_points=cfg.foot_confirm_points,
         )
         bead_end = None
         # A stretch without stripe between the flank and the substrate (black glue's dark flank, a flank too
@@ -347,8 +426,15 @@ def analyse_section(
         # that end of the gap is the toe (``substrate_end_toe``). The older rules are kept for comparison:
         # the seed (refined cascade points) clamped to the gap, or the flank's extrapolation.
         s_side, h_side = s[idx], height[idx]
-        under_floor = np.nonzero(h_side < 2.0 * noise)[0]
-        foot_i = int(under_floor[0]) if len(under_floor) else len(s_side) - 1
+        found = foot_index(
+            s_side,
+            h_side,
+            floor=2.0 * noise,
+            high=hi,
+            confirm_mm=cfg.foot_confirm_mm,
+            confirm_points=cfg.foot_confirm_points,
+        )
+        foot_i = found if found is not None else len(s_side) - 1
         jumps = np.nonzero(np.abs(np.diff(s_side[: foot_i + 1])) > gap_mm)[0]  # gaps up to the foot only
         # the gap nearest the substrate (the last going outward) that spans a drop from flank to substrate
         for g in jumps[::-1]:
@@ -402,30 +488,18 @@ def analyse_section(
         kp[B] = bead_ends[0]
     if bead_ends[1] is not None:
         kp[C] = bead_ends[1]
-    # --- apex: farthest from the chord D-E, to sub-sample with a local parabola in chord coordinates
-    chord = np.array([s_toe[1] - s_toe[0], r_toe[1] - r_toe[0]])
-    chord /= np.linalg.norm(chord)
-    perp = np.array([-chord[1], chord[0]])
-    t = (s - s_toe[0]) * chord[0] + (r - r_toe[0]) * chord[1]
-    dist = (s - s_toe[0]) * perp[0] + (r - r_toe[0]) * perp[1]
-    cand = np.nonzero((s > s_toe[0]) & (s < s_toe[1]))[0]
-    if len(cand) == 0:
-        cand = np.arange(len(s))
-    d_smooth = np.convolve(dist, np.ones(k_smooth) / k_smooth, mode="same")
-    i_top = int(cand[np.argmax(d_smooth[cand])])
-    half = max(3, int(0.08 * len(cand)))
-    win = np.arange(max(i_top - half, 0), min(i_top + half + 1, len(s)))
-    t_top, d_top = float(t[i_top]), float(d_smooth[i_top])
-    win = win[np.abs(s[win] - s[i_top]) <= max(0.5, 4.0 * cfg.blur_mm)]  # a sampled neighbourhood only
-    if len(win) >= 5:
-        qd = np.polyfit(t[win], dist[win], 2)
-        if qd[0] < 0:
-            t_q = float(np.clip(-qd[1] / (2 * qd[0]), t[win].min(), t[win].max()))
-            d_q = float(np.polyval(qd, t_q))
-            # the parabola may smooth the top, never invent one the data do not show
-            if d_q <= float(np.max(dist[win])) + 2.0 * noise:
-                t_top, d_top = t_q, d_q
-    top = np.array([s_toe[0], r_toe[0]]) + t_top * chord + d_top * perp
+    # --- apex: farthest from the chord D-E, to sub-sample with a local fit in chord coordinates
+    top = apex_point(
+        s,
+        r,
+        s_toe,
+        r_toe,
+        noise_mm=noise,
+        median_points=cfg.apex_median_points,
+        top_fraction=cfg.apex_top_fraction,
+        reach_mm=cfg.apex_reach_mm,
+        clip_sigmas=cfg.apex_clip_sigmas,
+    )
     kp[A] = _to3d(origin, axis_s, axis_r, top[:1], top[1:])[0]
     if seed_s is not None:
         # No stripe where the seed puts the apex (black glue swallowing the laser on the crown): the data
@@ -438,6 +512,89 @@ def analyse_section(
     section = _section(pts, s, r, height, origin, normal, axis_s, axis_r, kp, noise, plane_rms, flags)
     section.inlier_fraction = inlier_fraction
     return section
+
+
+def _running_median(values: FloatArray, k: int) -> FloatArray:
+    k = max(1, min(int(k), len(values)))
+    k -= 1 - k % 2  # odd
+    if k <= 1:
+        return np.asarray(values, dtype=np.float64)
+    vals = np.asarray(values, dtype=np.float64)
+    n, half = len(vals), k // 2
+    out: FloatArray = np.empty(n)
+    out[half : n - half] = np.median(np.lib.stride_tricks.sliding_window_view(vals, k), axis=1)
+    # the ends take the first and last full window's median: a replicated end point would outvote its
+    # neighbours there (a glint at the end of a short crown became its top)
+    out[:half] = out[half]
+    out[n - half :] = out[n - 1 - half]
+    return out
+
+
+def apex_point(
+    s: FloatArray,
+    r: FloatArray,
+    s_toe: FloatArray,
+    r_toe: FloatArray,
+    *,
+    noise_mm: float,
+    median_points: int = 7,
+    top_fraction: float = 0.15,
+    reach_mm: float = 0.5,
+    clip_sigmas: float = 3.0,
+) -> FloatArray:
+    """(s, r) of the apex: the top of the profile above the chord between the toes.
+
+    The crown of glossy glue throws glints: single points a tenth of a millimetre or more off the surface,
+    mostly above it, a different few in every frame. The highest point, or a short moving average's, follows
+    them (it made the height of black glue jump by 0.2 mm between frames of the same bead). So the top is
+    found on a running median of ``median_points``, and placed by a quadratic (in chord coordinates) fitted
+    to the whole crown: the run of points around the top within ``top_fraction`` of its height above the
+    chord, at least ``reach_mm`` either side, refitted without the points farther than ``clip_sigmas``
+    robust sigmas from it. A convex fit, or one that would invent a top the data do not show, leaves the
+    running median's top.
+    """
+    chord = np.array([s_toe[1] - s_toe[0], r_toe[1] - r_toe[0]])
+    chord /= np.linalg.norm(chord)
+    perp = np.array([-chord[1], chord[0]])
+    t = (s - s_toe[0]) * chord[0] + (r - r_toe[0]) * chord[1]
+    dist = (s - s_toe[0]) * perp[0] + (r - r_toe[0]) * perp[1]
+    cand = np.nonzero((s > s_toe[0]) & (s < s_toe[1]))[0]
+    if len(cand) == 0:
+        cand = np.arange(len(s))
+    med = _running_median(dist[cand], median_points)
+    j = int(np.argmax(med))
+    i_top = int(cand[j])
+    t_top, d_top = float(t[i_top]), float(med[j])
+    high = med >= (1.0 - top_fraction) * d_top
+    j_lo, j_hi = j, j
+    while j_lo > 0 and high[j_lo - 1]:
+        j_lo -= 1
+    while j_hi < len(cand) - 1 and high[j_hi + 1]:
+        j_hi += 1
+    t_lo = min(float(t[cand[j_lo]]), t_top - reach_mm)
+    t_hi = max(float(t[cand[j_hi]]), t_top + reach_mm)
+    win = cand[(t[cand] >= t_lo) & (t[cand] <= t_hi)]
+    if len(win) >= 6:
+        tw, dw = t[win], dist[win]
+        keep = np.ones(len(win), dtype=bool)
+        qd = np.polyfit(tw, dw, 2)
+        for _ in range(4):
+            res = dw - np.polyval(qd, tw)
+            scale = max(1.4826 * float(np.median(np.abs(res[keep]))), noise_mm)
+            new = np.abs(res) <= clip_sigmas * scale
+            if np.sum(new) < 6 or np.array_equal(new, keep):
+                break
+            keep = new
+            qd = np.polyfit(tw[keep], dw[keep], 2)
+        if qd[0] < 0:
+            t_q = float(np.clip(-qd[1] / (2 * qd[0]), tw[keep].min(), tw[keep].max()))
+            d_q = float(np.polyval(qd, t_q))
+            # the parabola may smooth the top, never invent one the data do not show: not above the
+            # running median's top by more than the noise (a glint at the end of a short crown bends it up)
+            if d_q <= d_top + 2.0 * noise_mm:
+                t_top, d_top = t_q, d_q
+    out: FloatArray = np.array([s_toe[0], r_toe[0]]) + t_top * chord + d_top * perp
+    return out
 
 
 def _to3d(

@@ -221,11 +221,12 @@ def test_a_short_hole_between_a_steep_flank_and_the_substrate_is_a_gap() -> None
     assert {"left_stripe_gap", "right_stripe_gap"} <= set(sec.flags)
     assert bead_width_mm(sec.keypoints_mm) == pytest.approx(3.0, abs=0.05)
     # with the old threshold (0.25 mm, 2.5 blurs) the hole was no gap: the two band points of equal height
-    # gave a flank line that ran back into the bead, and the toe was clamped to the last flank sample
+    # (the old band reached 50 % of the height) gave a flank line that ran back into the bead, and the toe
+    # was clamped to the last flank sample
     old = analyse_section(
         cloud,
         initial_keypoints_mm=seed,
-        settings=ToeSettings(blur_mm=0.05, gap_min_mm=0.25, gap_min_blurs=2.5),
+        settings=ToeSettings(blur_mm=0.05, gap_min_mm=0.25, gap_min_blurs=2.5, band_high_fraction=0.5),
     )
     assert old is not None
     assert bead_width_mm(old.keypoints_mm) < 3.0 - 0.2
@@ -253,7 +254,9 @@ def test_a_reflection_under_the_bead_is_not_taken_for_the_substrate() -> None:
     assert sec is not None
     assert bead_width_mm(sec.keypoints_mm) == pytest.approx(6.0, abs=0.03)
     kept = analyse_section(
-        cloud, initial_keypoints_mm=truth_keypoints(), settings=ToeSettings(blur_mm=0.01, ghost_drop_mm=0.0)
+        cloud,
+        initial_keypoints_mm=truth_keypoints(),
+        settings=ToeSettings(blur_mm=0.01, ghost_drop_mm=0.0, foot_confirm_mm=0.0),
     )
     assert kept is not None
     assert bead_width_mm(kept.keypoints_mm) < 6.0 - 1.0  # the ghost became the right flank's foot
@@ -274,3 +277,118 @@ def test_a_short_hole_in_a_shallow_flank_is_no_gap() -> None:
     assert sec is not None
     assert "left_stripe_gap" not in sec.flags
     assert np.linalg.norm(sec.keypoints_mm[D] - truth_keypoints()[D]) < 0.05
+
+
+def wavy_cap_cloud(seed: int, amplitude_mm: float = 0.02) -> np.ndarray:
+    """A shallow parabolic cap (6 mm x 0.8 mm) whose stripe wanders like a speckled one: a sum of random
+    waves of 0.2-0.5 mm period across the whole section, as rendered stripes show."""
+    rng = np.random.default_rng(seed)
+    x = np.arange(-8.0, 8.0, 0.03)
+    z = np.where(np.abs(x) < 3.0, 0.8 * (1 - (x / 3.0) ** 2), 0.0)
+    for _ in range(6):
+        period = rng.uniform(0.2, 0.5)
+        z = z + amplitude_mm / np.sqrt(3.0) * np.sin(2 * np.pi * x / period + rng.uniform(0, 2 * np.pi))
+    return to_cam(x, z)
+
+
+def test_toes_of_a_wavy_flank_are_steadier_with_a_line_than_with_a_free_quadratic() -> None:
+    seed_kp = truth_keypoints(width=6.0, height=0.8)
+    cfg = ToeSettings(blur_mm=0.08)
+    always_quadratic = ToeSettings(blur_mm=0.08, curvature_sigmas=0.0)
+    widths, widths_quadratic = [], []
+    for k in range(12):
+        cloud = wavy_cap_cloud(100 + k)
+        sec = analyse_section(cloud, initial_keypoints_mm=seed_kp, settings=cfg)
+        old = analyse_section(cloud, initial_keypoints_mm=seed_kp, settings=always_quadratic)
+        assert sec is not None and old is not None
+        widths.append(bead_width_mm(sec.keypoints_mm))
+        widths_quadratic.append(bead_width_mm(old.keypoints_mm))
+    # (both read the toes about 0.05 mm inside: the waves lift the noise floor that ends the flank band)
+    assert abs(float(np.mean(widths)) - 6.0) < 0.15
+    assert abs(float(np.mean(widths)) - 6.0) < abs(float(np.mean(widths_quadratic)) - 6.0)
+    assert float(np.std(widths, ddof=1)) < 0.8 * float(np.std(widths_quadratic, ddof=1))
+
+
+def test_glints_on_the_crown_do_not_raise_the_apex() -> None:
+    x, z = profile(width=6.0, height=1.5)
+    z = z.copy()
+    # single points well above the crown, a different few in every frame (the previous rule, a 5-point
+    # moving average's top refined by a local parabola, read 1.54 mm here)
+    glints = np.array([-0.3, -0.2, -0.06, 0.04, 0.16, 0.3])
+    z[np.searchsorted(x, glints)] += 0.2
+    sec = analyse_section(to_cam(x, z), initial_keypoints_mm=truth_keypoints(), settings=SHARP)
+    assert sec is not None
+    assert bead_height_mm(sec.keypoints_mm) == pytest.approx(1.5, abs=0.01)
+    # the highest point (a running median of one, no clipping) takes a glint for the top
+    naive = analyse_section(
+        to_cam(x, z),
+        initial_keypoints_mm=truth_keypoints(),
+        settings=ToeSettings(blur_mm=0.01, apex_median_points=1, apex_top_fraction=0.0, apex_reach_mm=0.02),
+    )
+    assert naive is not None
+    assert bead_height_mm(naive.keypoints_mm) > 1.6
+
+
+def test_a_short_crown_ending_in_a_glint_keeps_its_top() -> None:
+    # black glue: a few crown samples only, and the last one a glint 0.2 mm above the surface
+    x, z = profile(width=6.0, height=1.5)
+    crown = (np.abs(x) < 3.0) & ((x < -0.3) | (x > -0.1))
+    sub = np.abs(x) >= 3.0
+    keep = sub | ~crown
+    xs, zs = x[keep], z[keep].copy()
+    zs[np.nonzero(np.abs(xs) < 3.0)[0][-1]] += 0.2
+    sec = analyse_section(to_cam(xs, zs), initial_keypoints_mm=truth_keypoints(), settings=SHARP)
+    assert sec is not None
+    assert bead_height_mm(sec.keypoints_mm) == pytest.approx(1.5, abs=0.015)  # the previous rule: 1.537
+
+
+def test_substrate_end_toe_does_not_follow_the_pairing_of_the_two_cameras_samples() -> None:
+    # the substrate after a gap: one sample per pixel from each camera, paired closely or evenly spread
+    toes = []
+    for offset in (0.004, 0.015, 0.03):
+        cols = 0.5 + 0.06 * np.arange(10)
+        after = np.sort(np.concatenate([cols, cols + offset]))
+        s = np.concatenate([[0.0], after])
+        toes.append(substrate_end_toe(s, 0, steps=0.5))
+    assert float(np.ptp(toes)) < 0.01
+    assert toes[0] == pytest.approx(0.5 - 0.5 * 0.03, abs=0.005)
+
+
+def test_a_reflection_wider_than_the_ghost_reach_is_no_foot() -> None:
+    # a run of reflected points 0.1 mm long at the substrate's height in a hole of the right flank: too
+    # long for ghost_points (its middle has no higher point within its reach), but the flank rises again
+    # right after it, so it is not where the flank meets the substrate
+    x, z = profile()
+    hole = (x > 1.15) & (x < 1.35)
+    ghost_x = np.arange(1.2, 1.31, 0.02)
+    cloud = to_cam(
+        np.concatenate([x[~hole], ghost_x]), np.concatenate([z[~hole], np.full_like(ghost_x, 0.005)])
+    )
+    sec = analyse_section(cloud, initial_keypoints_mm=truth_keypoints(), settings=SHARP)
+    assert sec is not None
+    assert bead_width_mm(sec.keypoints_mm) == pytest.approx(6.0, abs=0.03)
+    unconfirmed = analyse_section(
+        cloud, initial_keypoints_mm=truth_keypoints(), settings=ToeSettings(blur_mm=0.01, foot_confirm_mm=0.0)
+    )
+    assert unconfirmed is not None
+    assert bead_width_mm(unconfirmed.keypoints_mm) < 6.0 - 1.0
+
+
+def test_a_cluster_of_reflections_above_the_substrate_is_not_the_bead() -> None:
+    # six points 2 mm up beside the bead (a reflection triangulated into the laser plane): higher than the
+    # crown, and a short moving average's highest point, but only 0.1 mm wide
+    x, z = profile(width=6.0, height=1.5)
+    spike_x = np.linspace(-4.6, -4.5, 6)
+    cloud = to_cam(np.concatenate([x, spike_x]), np.concatenate([z, np.full_like(spike_x, 2.0)]))
+    sec = analyse_section(cloud, initial_keypoints_mm=truth_keypoints(), settings=SHARP)
+    assert sec is not None and "degenerate_section" not in sec.flags
+    assert bead_width_mm(sec.keypoints_mm) == pytest.approx(6.0, abs=0.03)
+    assert bead_height_mm(sec.keypoints_mm) == pytest.approx(1.5, abs=0.01)
+    short = analyse_section(
+        cloud, initial_keypoints_mm=truth_keypoints(), settings=ToeSettings(blur_mm=0.01, apex_zone_mm=0.0)
+    )
+    assert (
+        short is None
+        or "degenerate_section" in short.flags
+        or abs(bead_width_mm(short.keypoints_mm) - 6.0) > 1.0
+    )
