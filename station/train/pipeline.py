@@ -28,7 +28,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from station.errors import InputError
-from station.measure.mtcnn import DEFAULT_BAND_MARGIN, Cascade, fix_boxes
+from station.measure.mtcnn import Cascade, fix_boxes
 from station.train.evaluate import evaluate_cascade
 from station.train.export import export_onnx
 from station.train.fit import FitConfig, fit, split
@@ -185,6 +185,21 @@ def derive_min_size_px(store: ImageStore, seeds: list[int]) -> float:
     return max(12.0, float(np.floor(0.8 * min(sides)))) if sides else 20.0
 
 
+def derive_max_size_px(store: ImageStore, seeds: list[int]) -> float | None:
+    """Twice the widest squared bead side in the training images, up to a multiple of 50 px.
+
+    Pyramid levels whose P-Net window is larger than that cannot produce a bead box the later stages keep,
+    so the cascade skips them (``max_size_px`` in cascade.json); None when there is no bead to size it by.
+    """
+    sides = [
+        float(sq[2] - sq[0] + 1)
+        for _, truth in store.items(seeds, flip_seed=0)
+        if truth.box_px is not None
+        for sq in [squared_truth_box(truth.box_px)]
+    ]
+    return float(50.0 * np.ceil(2.0 * max(sides) / 50.0)) if sides else None
+
+
 def stage_samples(
     stage: str,
     items: list[tuple[np.ndarray, Truth]],
@@ -329,7 +344,8 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             "thresholds": list(config.thresholds),
             "factor": 0.709,
             "stripe_band": True,  # bead models: P-Net only where a window can touch the laser stripe
-            "band_margin": DEFAULT_BAND_MARGIN,
+            "band_margin": 0.0,  # only windows touching the stripe span (no detection lost, 500 pairs)
+            "max_size_px": derive_max_size_px(store, seeds),
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

@@ -14,6 +14,7 @@ import numpy as np
 
 from station.measure.mtcnn import Cascade
 from station.train.pipeline import TrainConfig, train_cascade
+from station.train.samples import squared_truth_box
 
 
 @dataclass
@@ -81,6 +82,16 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
     cascade = Cascade(config.out_dir)
     assert cascade.channels == 1
     assert cascade.min_size_px == prov["cascade"]["min_size_px"] >= 12
+    # the largest pyramid window kept: twice the widest (squared) bead, a multiple of 50 px
+    widest_px = max(
+        float(sq[2] - sq[0] + 1)
+        for i in range(4)
+        for side in ("left", "right")
+        for sq in [squared_truth_box(np.asarray(fake_render(3_000_000 + i).truth[f"bbox_{side}_px"]))]
+    )
+    assert cascade.max_size_px is not None and cascade.max_size_px % 50 == 0
+    assert 2 * widest_px <= cascade.max_size_px < 2 * widest_px + 50
+    assert cascade.stripe_band and cascade.band_margin == 0.0
     assert isinstance(cascade.detect(fake_render(99).left), list)
     # rendered images are cached in the work folder, never in the model folder
     assert len(list((config.work_dir / "images").glob("*_left.png"))) == 4
