@@ -32,14 +32,17 @@ def parse_tcp_url(url: str) -> tuple[str, int]:
     return parsed.hostname, parsed.port
 
 
-def _recv_exact(sock: socket.socket, n: int) -> bytes:
-    buf = bytearray()
-    while len(buf) < n:
-        chunk = sock.recv(min(n - len(buf), 1 << 20))
-        if not chunk:
+def _recv_exact(sock: socket.socket, n: int) -> bytearray:
+    """``n`` bytes straight into one buffer (``recv_into``: no chunk objects, no joining copies)."""
+    buf = bytearray(n)
+    view = memoryview(buf)
+    got = 0
+    while got < n:
+        k = sock.recv_into(view[got:], min(n - got, 1 << 22))
+        if not k:
             raise ConnectionError("server closed the connection")
-        buf += chunk
-    return bytes(buf)
+        got += k
+    return buf
 
 
 def send_message(sock: socket.socket, header: dict[str, Any], payload: bytes = b"") -> None:
@@ -47,7 +50,7 @@ def send_message(sock: socket.socket, header: dict[str, Any], payload: bytes = b
     sock.sendall(struct.pack(">I", len(body)) + body + payload)
 
 
-def recv_message(sock: socket.socket) -> tuple[dict[str, Any], bytes]:
+def recv_message(sock: socket.socket) -> tuple[dict[str, Any], bytes | bytearray]:
     (n,) = struct.unpack(">I", _recv_exact(sock, 4))
     if n > MAX_HEADER_BYTES:
         raise ValueError(f"header of {n} bytes")
@@ -114,7 +117,7 @@ class NetStereoCamera:
             self._sock.close()
             self._sock = None
 
-    def _request(self, header: dict[str, Any], deadline_s: float) -> tuple[dict[str, Any], bytes]:
+    def _request(self, header: dict[str, Any], deadline_s: float) -> tuple[dict[str, Any], bytes | bytearray]:
         with self._lock:
             if self._sock is None:
                 self._connect()
@@ -132,7 +135,7 @@ class NetStereoCamera:
                 self._drop()
                 raise CommError(f"camera server {self.url}: {exc}", device=DEVICE) from exc
 
-    def _pair_from(self, trigger_id: int, header: dict[str, Any], payload: bytes) -> FramePair:
+    def _pair_from(self, trigger_id: int, header: dict[str, Any], payload: bytes | bytearray) -> FramePair:
         got = header.get("trigger_id")
         if header.get("op") != "pair" or got != trigger_id:
             raise CommError(
@@ -147,8 +150,11 @@ class NetStereoCamera:
                 raise ValueError(f"{header.get('encoding')} {n_left}+{n_right} bytes for {w} x {h}")
             if len(payload) != n_left + n_right:
                 raise ValueError(f"payload of {len(payload)} bytes, header says {n_left + n_right}")
-            left = np.frombuffer(payload, np.uint8, n_left).reshape(h, w).copy()
-            right = np.frombuffer(payload, np.uint8, n_right, offset=n_left).reshape(h, w).copy()
+            # views of the payload buffer (a bytearray this pair alone holds: writable, no copies)
+            left = np.frombuffer(payload, np.uint8, n_left).reshape(h, w)
+            right = np.frombuffer(payload, np.uint8, n_right, offset=n_left).reshape(h, w)
+            if not isinstance(payload, bytearray):
+                left, right = left.copy(), right.copy()
             meta = dict(header.get("meta") or {})
             meta["t_board_us"] = header.get("t_board_us")
             return FramePair(

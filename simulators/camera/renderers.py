@@ -14,17 +14,26 @@ import numpy as np
 from numpy.typing import NDArray
 
 
-def optics_renderer(world: Any = None, rig: Any = None, seed: int = 0) -> Callable[..., Any]:
-    """Renders what the rig sees from ``cam2base`` in ``world`` (default: an empty cell); one RNG stream."""
+def optics_renderer(
+    world: Any = None, rig: Any = None, seed: int = 0, *, parallel: bool = True
+) -> Callable[..., Any]:
+    """Renders what the rig sees from ``cam2base`` in ``world`` (default: an empty cell); one RNG stream.
+
+    ``parallel`` (default): the two cameras render concurrently on two threads (a camera server is its
+    own device; ``simulators.optics.concurrent``), deterministic for ``seed``; False: the sequential
+    render (the noise datasets have). The scene's textures and tables are built here, before the first
+    trigger.
+    """
     from simulators.optics import render_pair_at  # heavy: imported only when this renderer is built
+    from simulators.optics.concurrent import prepare_scene
     from simulators.world import World
 
     world = World() if world is None else world
-
+    prepare_scene(world)
     rng = np.random.default_rng(seed)
 
     def render(cam2base: NDArray[np.float64], laser_on: bool = True) -> Any:
-        return render_pair_at(world, cam2base, rig, rng, laser_on=laser_on)
+        return render_pair_at(world, cam2base, rig, rng, laser_on=laser_on, parallel=parallel)
 
     return render
 

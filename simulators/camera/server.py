@@ -327,7 +327,7 @@ class VirtualStereoCameraServer:
             "right_bytes": w * h,
             "meta": pair.meta,
         }
-        wire.write_message(conn, header, pair.left.tobytes(), pair.right.tobytes())
+        wire.write_message(conn, header, wire.image_bytes(pair.left), wire.image_bytes(pair.right))
 
     def _error(self, conn: socket.socket, code: str, message: str) -> None:
         wire.write_message(conn, {"op": "error", "code": code, "message": message})

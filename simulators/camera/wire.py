@@ -49,9 +49,15 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
-def write_message(sock: socket.socket, header: dict[str, Any], *payload: bytes) -> None:
-    total = sum(len(p) for p in payload)
+def write_message(sock: socket.socket, header: dict[str, Any], *payload: bytes | memoryview) -> None:
+    """One message; payload parts are sent as they are (an image's memoryview: no copy of it)."""
+    total = sum(memoryview(p).nbytes for p in payload)
     raw = json.dumps(dict(header, payload_bytes=total), default=_jsonable).encode("utf-8")
     sock.sendall(struct.pack(">I", len(raw)) + raw)
     for part in payload:
         sock.sendall(part)
+
+
+def image_bytes(image: Any) -> memoryview:
+    """The bytes of a C-contiguous uint8 image as a flat memoryview (for ``write_message``, no copy)."""
+    return memoryview(image).cast("B")

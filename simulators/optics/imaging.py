@@ -268,53 +268,38 @@ def splat_box(
     # bilinear splat adds about 1/6 px^2 of variance; take it out of the blur
     target = np.sqrt(np.maximum(sigma_px**2 - 1.0 / 6.0, SIGMA_LEVELS_PX[0] ** 2))
     level = np.abs(np.log(target)[:, None] - np.log(SIGMA_LEVELS_PX)[None, :]).argmin(axis=1)
-    boxes = []
-    for li in np.unique(level):
+    # the spots of each level in their original order (a stable sort), and the level's box
+    order = np.argsort(level, kind="stable")
+    counts = np.bincount(level, minlength=len(SIGMA_LEVELS_PX))
+    ends = np.cumsum(counts)
+    groups = []
+    for li in np.flatnonzero(counts):
         s = float(SIGMA_LEVELS_PX[li])
         pad = int(np.ceil(4 * s)) + 2
-        p = px[level == li]
-        x0 = max(int(np.floor(p[:, 0].min())) - pad, 0)
-        y0 = max(int(np.floor(p[:, 1].min())) - pad, 0)
-        x1 = min(int(np.ceil(p[:, 0].max())) + pad, w - 1)
-        y1 = min(int(np.ceil(p[:, 1].max())) + pad, h - 1)
+        idx = order[ends[li] - counts[li] : ends[li]]
+        p = px[idx]
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        x0 = max(int(np.floor(lo[0])) - pad, 0)
+        y0 = max(int(np.floor(lo[1])) - pad, 0)
+        x1 = min(int(np.ceil(hi[0])) + pad, w - 1)
+        y1 = min(int(np.ceil(hi[1])) + pad, h - 1)
         if x1 >= x0 and y1 >= y0:
-            boxes.append((x0, y0, x1, y1))
-    if not boxes:
+            groups.append((s, p, energy[idx], (x0, y0, x1, y1)))
+    if not groups:
         return np.zeros((0, 0), np.float32), None
-    bx0 = max(min(b[0] for b in boxes) - margin_px, 0)
-    by0 = max(min(b[1] for b in boxes) - margin_px, 0)
-    bx1 = min(max(b[2] for b in boxes) + margin_px, w - 1)
-    by1 = min(max(b[3] for b in boxes) + margin_px, h - 1)
+    bx0 = max(min(g[3][0] for g in groups) - margin_px, 0)
+    by0 = max(min(g[3][1] for g in groups) - margin_px, 0)
+    bx1 = min(max(g[3][2] for g in groups) + margin_px, w - 1)
+    by1 = min(max(g[3][3] for g in groups) + margin_px, h - 1)
     out = np.zeros((by1 - by0 + 1, bx1 - bx0 + 1), np.float32)
-    for li in np.unique(level):
-        sel = level == li
-        s = float(SIGMA_LEVELS_PX[li])
-        pad = int(np.ceil(4 * s)) + 2
-        p = px[sel]
-        x0 = max(int(np.floor(p[:, 0].min())) - pad, 0)
-        y0 = max(int(np.floor(p[:, 1].min())) - pad, 0)
-        x1 = min(int(np.ceil(p[:, 0].max())) + pad, w - 1)
-        y1 = min(int(np.ceil(p[:, 1].max())) + pad, h - 1)
-        if x1 < x0 or y1 < y0:
-            continue
+    for s, p, e, (x0, y0, x1, y1) in groups:
         bw, bh = x1 - x0 + 1, y1 - y0 + 1
         # Wide spots (defocus, subsurface, ghosts) are splatted and blurred on a grid k times coarser and
         # enlarged bilinearly: same centroid, energy and variance (the two bilinear steps add about
         # k^2 / 4 px^2, taken out of the blur), at a fraction of the cost of a wide blur over a wide box.
         k = 1 if s < 4.0 else (2 if s < 8.0 else 4)
         bwl, bhl = (bw, bh) if k == 1 else ((bw + k - 1) // k + 1, (bh + k - 1) // k + 1)
-        lx = (p[:, 0] - x0 + 0.5) / k - 0.5
-        ly = (p[:, 1] - y0 + 0.5) / k - 0.5
-        ix, iy = np.floor(lx).astype(np.int64), np.floor(ly).astype(np.int64)
-        fx, fy = lx - ix, ly - iy
-        e = energy[sel]
-        # the four bilinear corners in one bincount (spots near the image border may fall partly outside)
-        cx = np.concatenate([ix, ix + 1, ix, ix + 1])
-        cy = np.concatenate([iy, iy, iy + 1, iy + 1])
-        wgt = np.concatenate([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]) * np.tile(e, 4)
-        inside = (cx >= 0) & (cx < bwl) & (cy >= 0) & (cy < bhl)
-        acc = np.bincount(cy[inside] * bwl + cx[inside], weights=wgt[inside], minlength=bwl * bhl)
-        layer = acc.reshape(bhl, bwl).astype(np.float32)
+        layer = _bilinear_layer(p, e, x0, y0, k, bwl, bhl)
         if k == 1:
             layer = as_f32(cv2.GaussianBlur(layer, (0, 0), s, borderType=cv2.BORDER_CONSTANT))
         else:
@@ -324,6 +309,29 @@ def splat_box(
             layer = layer[:bh, :bw] * np.float32(1.0 / (k * k))
         out[y0 - by0 : y1 + 1 - by0, x0 - bx0 : x1 + 1 - bx0] += layer
     return out, (slice(by0, by1 + 1), slice(bx0, bx1 + 1))
+
+
+def _bilinear_layer(p: FloatArray, e: FloatArray, x0: int, y0: int, k: int, bwl: int, bhl: int) -> F32:
+    """Spots at pixels ``p`` (relative to (x0, y0), on a grid k times coarser) splatted bilinearly with
+    energies ``e`` into a ``bhl`` x ``bwl`` float32 layer (spots near the border may fall partly outside).
+
+    The compiled kernel (``kernels.bilinear_splat``) when numba is installed, else the numpy reference: the
+    same weights, summed in float64 in the same order as one bincount over the four corners."""
+    if _SENSOR_BACKEND.get() != "numpy":
+        from simulators.optics.kernels import bilinear_splat
+
+        return bilinear_splat(np.ascontiguousarray(p), np.ascontiguousarray(e), x0, y0, k, bwl, bhl)
+    lx = (p[:, 0] - x0 + 0.5) / k - 0.5
+    ly = (p[:, 1] - y0 + 0.5) / k - 0.5
+    ix, iy = np.floor(lx).astype(np.int64), np.floor(ly).astype(np.int64)
+    fx, fy = lx - ix, ly - iy
+    # the four bilinear corners in one bincount
+    cx = np.concatenate([ix, ix + 1, ix, ix + 1])
+    cy = np.concatenate([iy, iy, iy + 1, iy + 1])
+    wgt = np.concatenate([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]) * np.tile(e, 4)
+    inside = (cx >= 0) & (cx < bwl) & (cy >= 0) & (cy < bhl)
+    acc = np.bincount(cy[inside] * bwl + cx[inside], weights=wgt[inside], minlength=bwl * bhl)
+    return acc.reshape(bhl, bwl).astype(np.float32)
 
 
 def roi_of(img: F32, threshold: float, pad: int) -> tuple[slice, slice] | None:
@@ -409,19 +417,21 @@ def _noise_and_dn_in_bands(
     offset_map: F32,
     gain: F32 | None = None,
     bloom_add: tuple[tuple[slice, slice], F32] | None = None,
+    noise_u16: NDArray[np.uint16] | None = None,
 ) -> NDArray[np.uint8]:
     """(Gain, blooming spill,) clip, shot + read noise and DN: the compiled kernel or the numpy reference.
 
-    The noise is drawn for the whole frame first either way (the same generator state afterwards). The
-    kernel leaves ``e`` as it was; the reference works in place on it.
+    The noise is drawn for the whole frame first either way (the same generator state afterwards), or
+    given (``noise_u16``: ``uniform_u16(rng, e.shape)`` drawn earlier, the same numbers). The kernel
+    leaves ``e`` as it was; the reference works in place on it.
     """
     if _SENSOR_BACKEND.get() == "numpy":
         return _noise_and_dn_in_bands_numpy(
-            e, full_well_e, read_var_e2, rng, scale, offset_map, gain, bloom_add
+            e, full_well_e, read_var_e2, rng, scale, offset_map, gain, bloom_add, noise_u16
         )
     from simulators.optics.kernels import noise_dn
 
-    idx = uniform_u16(rng, e.shape)
+    idx = uniform_u16(rng, e.shape) if noise_u16 is None else noise_u16
     spill_at = None
     if bloom_add is not None:
         (b_rows, b_cols), spill = bloom_add
@@ -448,6 +458,7 @@ def _noise_and_dn_in_bands_numpy(
     offset_map: F32,
     gain: F32 | None = None,
     bloom_add: tuple[tuple[slice, slice], F32] | None = None,
+    noise_u16: NDArray[np.uint16] | None = None,
 ) -> NDArray[np.uint8]:
     """(Gain, blooming spill,) clip, shot + read noise and DN conversion over bands of ``BAND_ROWS`` rows.
 
@@ -455,7 +466,7 @@ def _noise_and_dn_in_bands_numpy(
     the noise drawn for the whole frame first, as there), so the same numbers; a band's six passes run on
     data in the cache instead of six trips through memory for the frame (about 1.6x faster).
     """
-    idx = uniform_u16(rng, e.shape)
+    idx = uniform_u16(rng, e.shape) if noise_u16 is None else noise_u16
     lut = _normal_lut()
     h, w = e.shape
     out = np.empty((h, w), np.uint8)
@@ -487,6 +498,12 @@ def _noise_and_dn_in_bands_numpy(
     return out
 
 
+def draws_noise_first(effects: Effects) -> bool:
+    """Whether ``sensor_to_dn`` draws nothing but ``uniform_u16(rng, shape)`` (the default sensor: PRNU
+    and DSNU, shot and read noise, 8-bit output), so that draw may be made ahead (``noise_u16``)."""
+    return bool(effects.fixed_pattern and effects.shot_noise and effects.read_noise and effects.quantise)
+
+
 def sensor_to_dn(
     electrons: F32,
     spec: CameraSpec,
@@ -494,13 +511,18 @@ def sensor_to_dn(
     rng: np.random.Generator,
     bright_roi: tuple[slice, slice] | None = None,
     gain_map: F32 | None = None,
+    noise_u16: NDArray[np.uint16] | None = None,
 ) -> NDArray[np.uint8]:
     """Electrons -> 8-bit DN: PRNU, blooming, shot and read noise, DSNU, black level, quantisation.
 
     Works in place on ``electrons`` (the caller's scratch image). ``bright_roi`` bounds where pixels can
     saturate (the stripe); None searches the whole image. ``gain_map`` (``pixel_gain``: vignetting x PRNU)
-    replaces the PRNU map when given.
+    replaces the PRNU map when given. ``noise_u16``: the frame's noise draw made earlier (only where
+    ``draws_noise_first(effects)``: then ``uniform_u16(rng, shape)`` is all this draws, so drawing it
+    beforehand gives the same image).
     """
+    if noise_u16 is not None and not draws_noise_first(effects):
+        raise ValueError("noise_u16 is only for the default sensor (see draws_noise_first)")
     e = electrons if electrons.flags.c_contiguous else np.ascontiguousarray(electrons)
     fw = np.float32(spec.full_well_e)
     scale = (255.0 - spec.black_level_dn) / spec.full_well_e
@@ -529,7 +551,7 @@ def sensor_to_dn(
                 spill = cv2.GaussianBlur(np.ascontiguousarray(excess), (0, 0), sigmaX=1.2, sigmaY=4.0)
                 bloom_add = (where, as_f32(np.float32(effects.bloom_fraction) * spill))
         return _noise_and_dn_in_bands(
-            e, float(fw), np.float32(spec.read_noise_e**2), rng, scale, offset, gain, bloom_add
+            e, float(fw), np.float32(spec.read_noise_e**2), rng, scale, offset, gain, bloom_add, noise_u16
         )
     offset_map = None
     if effects.fixed_pattern:
@@ -553,7 +575,8 @@ def sensor_to_dn(
             e[roi] += np.float32(effects.bloom_fraction) * spill
     if effects.shot_noise and effects.read_noise and offset_map is not None and effects.quantise:
         # the default sensor: the rest in bands of rows that stay in the cache
-        return _noise_and_dn_in_bands(e, float(fw), np.float32(spec.read_noise_e**2), rng, scale, offset_map)
+        read_var = np.float32(spec.read_noise_e**2)
+        return _noise_and_dn_in_bands(e, float(fw), read_var, rng, scale, offset_map, noise_u16=noise_u16)
     # cv2.min / cv2.max with a scalar are several times faster than np.minimum / np.maximum here
     cv2.min(e, 1.6 * float(fw), dst=e)
     if effects.shot_noise or effects.read_noise:

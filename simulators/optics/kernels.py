@@ -51,7 +51,7 @@ MODE_MARGIN = 3  # out[0] = lower bound of the distance to any glue
 MODE_CLOSEST = 4  # out[0] = arclength s, out[1] = signed lateral distance d
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _closest(seg: FloatArray, x: float, y: float) -> tuple[float, float]:
     """Arclength and signed lateral distance of the closest seam point (ties: the earlier segment).
 
@@ -115,14 +115,14 @@ def _closest(seg: FloatArray, x: float, y: float) -> tuple[float, float]:
     return best_s, best_d
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _window(s: float, lo: float, hi: float, taper: float) -> float:
     a = min(max((s - lo) / taper, 0.0), 1.0)
     b = min(max((hi - s) / taper, 0.0), 1.0)
     return 0.5 * (1.0 - math.cos(math.pi * a)) * 0.5 * (1.0 - math.cos(math.pi * b))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _bump(s: float, centre: float, length: float) -> float:
     u = (s - centre) / max(length / 2.0, 1e-9)
     if abs(u) < 1.0:
@@ -130,7 +130,7 @@ def _bump(s: float, centre: float, length: float) -> float:
     return 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _profile(bead: FloatArray, var: FloatArray, defects: FloatArray, s: float) -> tuple[float, float, float]:
     """Width, height and lateral offset of the bead at arclength s (``Bead.profile_at``)."""
     vw = 0.0
@@ -170,7 +170,7 @@ def _profile(bead: FloatArray, var: FloatArray, defects: FloatArray, s: float) -
     return w, h, off
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _shape(family: float, xi: float, param: float, aspect: float, peak: float) -> float:
     """Cross-section f(xi) (``profile_shape``)."""
     if not abs(xi) < 1.0:
@@ -193,7 +193,7 @@ def _shape(family: float, xi: float, param: float, aspect: float, peak: float) -
     return max(f, 0.0)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _thickness_edge(bead: FloatArray, w: float, h: float, off: float, d: float) -> tuple[float, float]:
     if not (h > 0.02 and w > 0.05):  # PRESENT_HEIGHT_MM
         return 0.0, -np.inf
@@ -202,7 +202,7 @@ def _thickness_edge(bead: FloatArray, w: float, h: float, off: float, d: float) 
     return h * f, w / 2.0 - abs(d - off)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _substrate_z(bead: FloatArray, x: float, y: float) -> float:
     if bead[11] == 0.0:
         return 0.0
@@ -212,7 +212,7 @@ def _substrate_z(bead: FloatArray, x: float, y: float) -> float:
     return -sag if bead[15] != 0.0 else sag
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _node_below(nodes: FloatArray, lo: float, delta: float, s: float) -> int:
     """The last j with nodes[j] <= s (nodes from ``lo`` every ``delta``, nodes[0] <= s < nodes[-1]): what
     ``np.searchsorted(nodes, s, side="right") - 1`` gives, from a guess on the even spacing, then fixed."""
@@ -225,7 +225,7 @@ def _node_below(nodes: FloatArray, lo: float, delta: float, s: float) -> int:
     return j
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _height_field(
     x: FloatArray,
     y: FloatArray,
@@ -329,7 +329,7 @@ def _height_field(
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _surface_point(
     seg: FloatArray,
     bead: FloatArray,
@@ -355,7 +355,7 @@ def _surface_point(
     return _substrate_z(bead, x, y) + thick
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _gap(
     seg: FloatArray,
     bead: FloatArray,
@@ -374,7 +374,7 @@ def _gap(
     return pz - _surface_point(seg, bead, var, defects, blobs, px, py)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _march_hits(
     o: FloatArray,
     d: FloatArray,
@@ -487,7 +487,7 @@ def _march_hits(
     return hi
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _shadow_blocked(
     o: FloatArray,
     d: FloatArray,
@@ -588,7 +588,7 @@ def _fma_f32_intrinsic(typingctx: object, a: types.Type, b: types.Type, c: types
 _fma_f32 = cast(Callable[[np.float32, np.float32, np.float32], np.float32], _fma_f32_intrinsic)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _noise_dn(
     e: NDArray[np.float32],
     gain: NDArray[np.float32],
@@ -677,6 +677,208 @@ def noise_dn(
     )
 
 
+# --------------------------------------------------------------------------------------- glue layer
+# ``render._glue_layer`` evaluates the height field in five batches (the candidates; twice the glue pixels
+# moved back along their rays: the bead's parallax; the normals' two forward steps), with numpy gathers in
+# between. These do the same: the same batches through ``_height_field`` (so the same interpolation nodes
+# per batch) and the same element-wise formulas, without leaving compiled code (and the GIL) in between.
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _glue_parallax(
+    x0: FloatArray,
+    y0: FloatArray,
+    rx: FloatArray,
+    ry: FloatArray,
+    rz: FloatArray,
+    seg: FloatArray,
+    bead: FloatArray,
+    var: FloatArray,
+    defects: FloatArray,
+    blobs: FloatArray,
+    step: float,
+) -> FloatArray:
+    """Rows: thickness, edge distance, x, y of the glue surface seen along each ray (see above)."""
+    n = x0.shape[0]
+    first = _height_field(x0, y0, seg, bead, var, defects, blobs, MODE_GLUE_INTERP, step)
+    out = np.empty((4, n))
+    m = 0
+    for i in range(n):
+        out[0, i] = first[0, i]
+        out[1, i] = first[1, i]
+        out[2, i] = x0[i]
+        out[3, i] = y0[i]
+        if first[0, i] > 0.0:
+            m += 1
+    if m == 0:
+        return out
+    act = np.empty(m, np.int64)
+    j = 0
+    for i in range(n):
+        if first[0, i] > 0.0:
+            act[j] = i
+            j += 1
+    xa = np.empty(m)
+    ya = np.empty(m)
+    ba = np.empty(m)
+    for j in range(m):
+        ba[j] = first[0, act[j]]
+    for it in range(2):
+        for j in range(m):
+            k = act[j]
+            back = 1.0 / max(abs(rz[k]), 0.05)
+            xa[j] = x0[k] - ba[j] * back * rx[k]
+            ya[j] = y0[k] - ba[j] * back * ry[k]
+        res = _height_field(xa, ya, seg, bead, var, defects, blobs, MODE_GLUE_INTERP, step)
+        for j in range(m):
+            ba[j] = res[0, j]
+            if it == 1:
+                out[1, act[j]] = res[1, j]
+    for j in range(m):
+        k = act[j]
+        out[0, k] = ba[j]
+        out[2, k] = xa[j]
+        out[3, k] = ya[j]
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _glue_slopes(
+    x: FloatArray,
+    y: FloatArray,
+    thickness: FloatArray,
+    seg: FloatArray,
+    bead: FloatArray,
+    var: FloatArray,
+    defects: FloatArray,
+    blobs: FloatArray,
+    step: float,
+    h: float,
+) -> FloatArray:
+    """Rows: -dz/dx, -dz/dy of the surface (substrate + glue) by forward differences of step ``h``."""
+    n = x.shape[0]
+    xs = np.empty(n)
+    ys = np.empty(n)
+    for i in range(n):
+        xs[i] = x[i] + h
+        ys[i] = y[i] + h
+    zx = _height_field(xs, y, seg, bead, var, defects, blobs, MODE_GLUE_INTERP, step)
+    zy = _height_field(x, ys, seg, bead, var, defects, blobs, MODE_GLUE_INTERP, step)
+    out = np.empty((2, n))
+    for i in range(n):
+        z0 = _substrate_z(bead, x[i], y[i]) + thickness[i]
+        out[0, i] = -((_substrate_z(bead, xs[i], y[i]) + zx[0, i]) - z0) / h
+        out[1, i] = -((_substrate_z(bead, x[i], ys[i]) + zy[0, i]) - z0) / h
+    return out
+
+
+_GLUE_PARALLAX = cast(Callable[..., FloatArray], _glue_parallax)
+_GLUE_SLOPES = cast(Callable[..., FloatArray], _glue_slopes)
+
+
+def glue_parallax(
+    x0: FloatArray,
+    y0: FloatArray,
+    ray: tuple[FloatArray, FloatArray, FloatArray],
+    tables: Tables,
+    step: float,
+) -> FloatArray:
+    """(4 x n) thickness, edge distance, x, y of the glue surface along the rays from substrate hits
+    (x0, y0) (1-D contiguous float64, part frame; ``ray``: the rays' part-frame components)."""
+    return _GLUE_PARALLAX(x0, y0, *ray, *tables, float(step))
+
+
+def glue_slopes(
+    x: FloatArray, y: FloatArray, thickness: FloatArray, tables: Tables, step: float, h_mm: float
+) -> FloatArray:
+    """(2 x n) -dz/dx and -dz/dy of substrate + glue at (x, y) (forward differences of ``h_mm``)."""
+    return _GLUE_SLOPES(x, y, thickness, *tables, float(step), float(h_mm))
+
+
+# ------------------------------------------------------------------------------------ bilinear splat
+# ``imaging._bilinear_layer``'s numpy reference computes the four corner weights of every spot and sums them
+# with one ``bincount`` over the corners concatenated (corner 0 of every spot, then corner 1, ...), in
+# float64; this does the same products and the same additions in the same order, without the temporaries.
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _bilinear_splat(
+    p: FloatArray, e: FloatArray, x0: int, y0: int, k: int, bwl: int, bhl: int
+) -> NDArray[np.float32]:
+    n = p.shape[0]
+    ix = np.empty(n, np.int64)
+    iy = np.empty(n, np.int64)
+    w = np.empty((4, n))
+    for i in range(n):
+        lx = (p[i, 0] - x0 + 0.5) / k - 0.5
+        ly = (p[i, 1] - y0 + 0.5) / k - 0.5
+        fix = math.floor(lx)
+        fiy = math.floor(ly)
+        ix[i] = np.int64(fix)
+        iy[i] = np.int64(fiy)
+        fx = lx - np.float64(ix[i])
+        fy = ly - np.float64(iy[i])
+        w[0, i] = (1 - fx) * (1 - fy) * e[i]
+        w[1, i] = fx * (1 - fy) * e[i]
+        w[2, i] = (1 - fx) * fy * e[i]
+        w[3, i] = fx * fy * e[i]
+    acc = np.zeros(bwl * bhl)
+    for c in range(4):
+        dx = c % 2
+        dy = c // 2
+        for i in range(n):
+            cx = ix[i] + dx
+            cy = iy[i] + dy
+            if cx >= 0 and cx < bwl and cy >= 0 and cy < bhl:
+                acc[cy * bwl + cx] += w[c, i]
+    out = np.empty((bhl, bwl), np.float32)
+    for r in range(bhl):
+        for q in range(bwl):
+            out[r, q] = np.float32(acc[r * bwl + q])
+    return out
+
+
+_BILINEAR_SPLAT = cast(Callable[..., NDArray[np.float32]], _bilinear_splat)
+
+
+def bilinear_splat(
+    p: FloatArray, e: FloatArray, x0: int, y0: int, k: int, bwl: int, bhl: int
+) -> NDArray[np.float32]:
+    """Spots ``p`` (N x 2 px, C-contiguous float64) with energies ``e`` splatted bilinearly into a
+    ``bhl`` x ``bwl`` layer whose pixel (0, 0) sits at (x0, y0) on a grid ``k`` times coarser."""
+    return _BILINEAR_SPLAT(p, e, int(x0), int(y0), int(k), int(bwl), int(bhl))
+
+
+# ------------------------------------------------------------------------------------ texel maps
+# ``render._textured_in_bands`` wraps interpolated texel coordinates into one texture tile per pixel:
+# ``f - floor(f * (1 / n)) * n`` in float32, four numpy passes per map; this is the same float32 operations
+# per pixel in one pass over a band's remapped channels.
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _wrap_texel_maps(
+    res: NDArray[np.float32], inv_n: np.float32, n: np.float32
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    rows, cols = res.shape[0], res.shape[1]
+    mu = np.empty((rows, cols), np.float32)
+    mv = np.empty((rows, cols), np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            fu = res[r, c, 1]
+            fv = res[r, c, 2]
+            mu[r, c] = fu - np.floor(fu * inv_n) * n
+            mv[r, c] = fv - np.floor(fv * inv_n) * n
+    return mu, mv
+
+
+_WRAP_TEXEL_MAPS = cast(Callable[..., tuple[NDArray[np.float32], NDArray[np.float32]]], _wrap_texel_maps)
+
+
+def wrap_texel_maps(res: NDArray[np.float32], n_tex: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Channels 1 and 2 of ``res`` (rows x cols x 4 float32) wrapped into [0, n_tex): (mu, mv)."""
+    return _WRAP_TEXEL_MAPS(res, np.float32(1.0 / n_tex), np.float32(n_tex))
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) every entry point now, on tiny inputs of the real types.
 
@@ -702,3 +904,7 @@ def warm_up() -> None:
     shadow_blocked(o, d, t, np.zeros(1), np.zeros(1), np.linspace(0.0, 1.0, 3), tables, 1.0)
     one = np.ones((1, 1), np.float32)
     noise_dn(one, one, (0, 0, one), 2.0, 1.0, np.zeros((1, 1), np.uint16), np.zeros(4, np.float32), 1.0, one)
+    bilinear_splat(np.zeros((1, 2)), np.ones(1), 0, 0, 1, 2, 2)
+    wrap_texel_maps(np.zeros((1, 1, 4), np.float32), 512)
+    glue_parallax(x, x, (x, x, x), tables, 0.05)
+    glue_slopes(x, x, x, tables, 0.05, 1e-3)

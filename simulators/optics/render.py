@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -46,6 +47,7 @@ from simulators.world import (
     World,
     board_texture,
     height_field_backend,
+    packed_height_field,
 )
 from station.calibration.files import StereoCalibration
 from station.geometry import FloatArray, PinholeCamera, compose, invert, transform_points
@@ -55,6 +57,10 @@ AMBIENT_GRID_PX = 12
 # The ambient glue layer interpolates the bead's width/height/offset along the seam every 0.05 mm (errors
 # ~1e-4 mm at the sharpest defect, invisible at 0.24 mm per pixel; the laser stripe and truth are exact).
 AMBIENT_PROFILE_STEP_MM = 0.05
+NORMAL_STEP_MM = 1e-3  # forward-difference step of the glue layer's normals
+# With the numba height field, the glue layer runs as two compiled passes (the same numbers as its numpy
+# steps around the compiled height field, which False selects: the tests compare the two).
+FUSED_GLUE_LAYER = True
 BOARD_MM_PER_TEXEL = 0.03
 BACKGROUND_ALBEDO = 0.03
 CEILING_LIGHT_BASE = np.array([0.25, 0.35, 1.0]) / np.linalg.norm([0.25, 0.35, 1.0])
@@ -456,7 +462,7 @@ def _forward_normals(
     """Unit surface normals (part frame) by forward differences where the glue thickness is already known
     (two surface evaluations instead of four; the 1 um step makes the difference to central ones negligible
     for shading)."""
-    step = 1e-3
+    step = NORMAL_STEP_MM
     sub = part.substrate.height_mm
     z0 = sub(x, y) + thickness
     zx = sub(x + step, y) + part.glue_thickness_and_edge(x + step, y, AMBIENT_PROFILE_STEP_MM, plan)[0]
@@ -496,6 +502,30 @@ def _glue_layer(
     y0 = qy.reshape(-1)[near].astype(np.float64)
     # Every later evaluation lies within the parallax shift (at most the glue's height along the ray) plus
     # the normals' 1 um step of (x0, y0): one segment plan serves them all (same numbers, fewer calls).
+    if height_field_backend() == "numba" and FUSED_GLUE_LAYER:
+        # the same batches and formulas in two compiled calls (``kernels.glue_parallax``/``glue_slopes``)
+        from simulators.optics.kernels import glue_parallax, glue_slopes
+
+        tables = packed_height_field(part)
+        b, edge, xs, ys = glue_parallax(x0, y0, (rx, ry, rz), tables, AMBIENT_PROFILE_STEP_MM)
+        c = np.clip(0.5 + edge / pixel_mm, 0.0, 1.0)
+        on = c > 0.0
+        idx = near[on]
+        if len(idx):
+            gx, gy = glue_slopes(
+                np.ascontiguousarray(xs[on]),
+                np.ascontiguousarray(ys[on]),
+                np.ascontiguousarray(b[on]),
+                tables,
+                AMBIENT_PROFILE_STEP_MM,
+                NORMAL_STEP_MM,
+            )
+            n = np.stack([gx, gy, np.ones_like(gx)], axis=-1)
+            n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+            shade = 0.45 + 0.55 * np.clip(n @ light_dir_part, 0.0, 1.0)
+            cover[idx] = c[on]
+            value[idx] = glue_albedo * shade
+        return cover.reshape(shape), value.reshape(shape)
     plan = None
     if part.bead is not None and len(part.seam.segments) > 1 and height_field_backend() != "numba":
         reach_mm = part.max_bead_height_mm() * back * np.sqrt(rx * rx + ry * ry) + 2e-3
@@ -530,6 +560,7 @@ def _glue_layer(
 
 
 _KEEPS_ONES: dict[int, tuple[F32, bool]] = {}
+_CACHE_LOCK = threading.Lock()  # guards the eviction of the two small caches below
 
 
 def _remap_keeps_ones(mx: F32, my: F32, shape: tuple[int, int]) -> bool:
@@ -540,9 +571,10 @@ def _remap_keeps_ones(mx: F32, my: F32, shape: tuple[int, int]) -> bool:
         return hit[1]
     ones = np.ones(shape, np.float32)
     keeps = bool(np.all(cv2.remap(ones, mx, my, cv2.INTER_LINEAR) == 1.0))
-    if len(_KEEPS_ONES) >= 8:
-        _KEEPS_ONES.pop(next(iter(_KEEPS_ONES), 0), None)
-    _KEEPS_ONES[id(mx)] = (mx, keeps)
+    with _CACHE_LOCK:  # the two cameras may render on two threads
+        if len(_KEEPS_ONES) >= 8:
+            _KEEPS_ONES.pop(next(iter(_KEEPS_ONES), 0), None)
+        _KEEPS_ONES[id(mx)] = (mx, keeps)
     return keeps
 
 
@@ -555,10 +587,16 @@ def _wrap_padded(tex: F32) -> F32:
     if hit is not None and hit[0] is tex:
         return hit[1]
     padded = as_f32(np.pad(tex, ((0, 2), (0, 2)), mode="wrap"))
-    if len(_PADDED) >= 4:
-        _PADDED.pop(next(iter(_PADDED), 0), None)  # tolerant of another thread doing the same
-    _PADDED[id(tex)] = (tex, padded)
+    with _CACHE_LOCK:
+        if len(_PADDED) >= 4:
+            _PADDED.pop(next(iter(_PADDED), 0), None)
+        _PADDED[id(tex)] = (tex, padded)
     return padded
+
+
+def wrap_padded_texture(tex: F32) -> F32:
+    """A substrate texture with its wrapped border for the ambient remap (cached for recent textures)."""
+    return _wrap_padded(tex)
 
 
 def _remap_wrapped(tex: F32, mu: F32, mv: F32) -> F32:
@@ -626,18 +664,29 @@ def _textured_in_bands(
         res = as_f32(cv2.remap(stack, mx[rows], my[rows], cv2.INTER_LINEAR))
         band = amb[rows]
         band[...] = res[..., 0]
-        maps = []
-        for f in (res[..., 1], res[..., 2]):
-            tiles = f * np.float32(1.0 / n_tex)
-            np.floor(tiles, out=tiles)
-            tiles *= np.float32(n_tex)
-            maps.append(as_f32(f - tiles))
+        maps = _wrapped_texel_maps(res, n_tex)
         tex_band = _remap_wrapped(tex, maps[0], maps[1])
         tex_band -= np.float32(1.0)
         tex_band += np.float32(1.0)
         band *= tex_band
         field_half[rows] = res[..., 3]
     return amb, field_half
+
+
+def _wrapped_texel_maps(res: F32, n_tex: int) -> tuple[F32, F32]:
+    """Channels 1 and 2 (texel u, v) of a remapped band wrapped into one tile: ``f - floor(f / n) * n``
+    in float32 (the compiled kernel when numba is installed; the numpy passes are its reference)."""
+    if height_field_backend() == "numba":
+        from simulators.optics.kernels import wrap_texel_maps
+
+        return wrap_texel_maps(np.ascontiguousarray(res), n_tex)
+    maps = []
+    for f in (res[..., 1], res[..., 2]):
+        tiles = f * np.float32(1.0 / n_tex)
+        np.floor(tiles, out=tiles)
+        tiles *= np.float32(n_tex)
+        maps.append(as_f32(f - tiles))
+    return maps[0], maps[1]
 
 
 def _blend_glue(amb: F32, cover_q: F32, glue_val: F32) -> None:
@@ -914,6 +963,12 @@ def _prefiltered_cached(key: tuple[str, int, int, float, float, str, float]) -> 
     return as_f32(cv2.GaussianBlur(tex, (0, 0), 1.0))
 
 
+def prefiltered_board_texture(board: CalibrationBoard) -> F32:
+    """The board's texture prefiltered to the pixel footprint (cached per board design)."""
+    _board_tex(board)
+    return _prefiltered(board)
+
+
 def _prefiltered(board: CalibrationBoard) -> F32:
     return _prefiltered_cached(
         (
@@ -1039,6 +1094,7 @@ def render_pair_at(
     ambient_fullwell: float | None = None,
     laser_power: float = 1.0,
     exposure_scale: float = 1.0,
+    parallel: bool = False,
 ) -> RenderedPair:
     """Render the pair the rig sees with its left camera at ``cam2base`` (laser fixed to the rig).
 
@@ -1046,59 +1102,180 @@ def render_pair_at(
     about 0.6 with the laser off); None draws it from ``effects.ambient_fullwell``. ``laser_power`` scales
     the laser (1 = nominal, e.g. a trigger's laser_power_pct / 100); ``exposure_scale`` scales all light
     (exposure time relative to nominal).
+
+    ``parallel=True`` renders the two cameras concurrently (``simulators.optics.concurrent``: one worker
+    thread plus the calling one, each stage with its own random stream drawn from ``rng``): deterministic
+    for a seed, the same scene, truth, exposure and light level, but other noise than the sequential
+    render (which datasets use, bit-identical to earlier versions).
     """
-    rig = rig or default_rig()
-    eff = effects if effects is not None else Effects()
-    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-    cam2base = np.asarray(cam2base, dtype=np.float64).reshape(4, 4)
-    exposure = float(np.exp(gen.normal(0.0, eff.exposure_jitter))) if eff.exposure_jitter > 0 else 1.0
-    exposure *= laser_power * exposure_scale
+    if parallel:
+        from simulators.optics.concurrent import render_pair_concurrent
+
+        return render_pair_concurrent(
+            world,
+            cam2base,
+            rig,
+            rng,
+            effects=effects,
+            laser_on=laser_on,
+            ambient_fullwell=ambient_fullwell,
+            laser_power=laser_power,
+            exposure_scale=exposure_scale,
+        )
+    rig, eff, gen, cam2base = setup_render(rig, effects, rng, cam2base)
+    exposure = draw_exposure(gen, eff, laser_power, exposure_scale)
     section = None
     light = None
     if laser_on and (world.parts or world.boards):
         stripe = sample_stripe(world, cam2base, rig)
         section = section_truth(world, cam2base, rig, stripe)
         light = _light_samples(world, cam2base, rig, stripe, eff)
-    if ambient_fullwell is not None:
-        level = ambient_fullwell
-    else:
-        lo, hi = eff.ambient_fullwell
-        level = (
-            float(np.exp(gen.uniform(math.log(max(lo, 1e-6)), math.log(max(hi, 1e-6)))))
-            if eff.ambient
-            else 0.0
-        )
+    level = draw_level(gen, eff, ambient_fullwell)
     images = []
     for side in ("left", "right"):
-        spec = rig.camera_spec(side)
-        cam = rig.left if side == "left" else rig.right
-        w, h = cam.image_size_px
-        bright: tuple[slice, slice] | None = (slice(0, 0), slice(0, 0))
-        if level > 0:
-            e = _ambient_electrons(
-                world, cam2base, rig, side, eff, level * exposure_scale * spec.full_well_e, gen
-            )
-            e = np.ascontiguousarray(e, dtype=np.float32)
-            if level > 0.3 or world.boards:
-                bright = None  # bright scenes may saturate anywhere
-        else:
-            e = np.zeros((h, w), np.float32)
+        e, bright = ambient_image(world, cam2base, rig, side, eff, level, exposure_scale, gen)
         if light is not None:
-            stripe_box, where, stripe_roi = _stripe_electrons(
-                world, cam2base, rig, side, light, eff, exposure, gen
-            )
-            if where is not None:
-                e[where] += stripe_box  # the stripe image is exactly 0 outside its box
-            if bright is not None:
-                bright = stripe_roi if stripe_roi is not None else bright
-        # vignetting x PRNU in one cached map
-        images.append(sensor_to_dn(e, spec, eff, gen, bright, gain_map=pixel_gain(cam, spec, eff)))
+            stripe_e = stripe_image(world, cam2base, rig, side, light, eff, exposure, gen)
+            bright = add_stripe(e, bright, stripe_e)
+        images.append(sensor_image(e, rig, side, eff, bright, gen))
+    vis = section_visibility(world, cam2base, rig, section)
+    return assemble_pair(world, cam2base, rig, section, vis, images[0], images[1], exposure, level)
+
+
+# Stages of one pair, shared by the sequential render above and the concurrent one
+# (``simulators.optics.concurrent``): each takes its random generator explicitly.
+
+Bright = tuple[slice, slice] | None
+StripeImage = tuple[F32, tuple[slice, slice] | None, tuple[slice, slice] | None]
+
+
+def setup_render(
+    rig: Rig | None,
+    effects: Effects | None,
+    rng: np.random.Generator | int | None,
+    cam2base: FloatArray,
+) -> tuple[Rig, Effects, np.random.Generator, FloatArray]:
+    """Defaults: the default rig, all effects, a generator from a seed, cam2base as a 4 x 4 float array."""
+    rig = rig or default_rig()
+    eff = effects if effects is not None else Effects()
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    return rig, eff, gen, np.asarray(cam2base, dtype=np.float64).reshape(4, 4)
+
+
+def draw_exposure(gen: np.random.Generator, eff: Effects, laser_power: float, exposure_scale: float) -> float:
+    """The pair's laser exposure factor (jitter x laser power x exposure scale); draws from ``gen``."""
+    exposure = float(np.exp(gen.normal(0.0, eff.exposure_jitter))) if eff.exposure_jitter > 0 else 1.0
+    return exposure * (laser_power * exposure_scale)  # as ``exposure *= laser_power * exposure_scale``
+
+
+def draw_level(gen: np.random.Generator, eff: Effects, ambient_fullwell: float | None) -> float:
+    """The pair's ambient light level (fraction of full well): fixed, or drawn from ``gen``."""
+    if ambient_fullwell is not None:
+        return ambient_fullwell
+    lo, hi = eff.ambient_fullwell
+    if not eff.ambient:
+        return 0.0
+    return float(np.exp(gen.uniform(math.log(max(lo, 1e-6)), math.log(max(hi, 1e-6)))))
+
+
+def ambient_image(
+    world: World,
+    cam2base: FloatArray,
+    rig: Rig,
+    side: str,
+    eff: Effects,
+    level: float,
+    exposure_scale: float,
+    rng: np.random.Generator,
+) -> tuple[F32, Bright]:
+    """One camera's scene under ambient light (electrons, a fresh image) and where it may saturate
+    (None: anywhere; an empty box: nowhere yet)."""
+    spec = rig.camera_spec(side)
+    cam = rig.left if side == "left" else rig.right
+    w, h = cam.image_size_px
+    bright: Bright = (slice(0, 0), slice(0, 0))
+    if level > 0:
+        level_e = level * exposure_scale * spec.full_well_e
+        e = _ambient_electrons(world, cam2base, rig, side, eff, level_e, rng)
+        e = np.ascontiguousarray(e, dtype=np.float32)
+        if level > 0.3 or world.boards:
+            bright = None  # bright scenes may saturate anywhere
+    else:
+        e = np.zeros((h, w), np.float32)
+    return e, bright
+
+
+def light_samples(
+    world: World, cam2base: FloatArray, rig: Rig, stripe: Stripe, eff: Effects
+) -> _LightSamples:
+    """The light leaving the stripe's samples (camera-independent; no random numbers)."""
+    return _light_samples(world, cam2base, rig, stripe, eff)
+
+
+def stripe_image(
+    world: World,
+    cam2base: FloatArray,
+    rig: Rig,
+    side: str,
+    light: _LightSamples,
+    eff: Effects,
+    exposure: float,
+    rng: np.random.Generator,
+) -> StripeImage:
+    """One camera's laser stripe (electrons) as a box image, where it sits and its bright ROI."""
+    return _stripe_electrons(world, cam2base, rig, side, light, eff, exposure, rng)
+
+
+def add_stripe(e: F32, bright: Bright, stripe: StripeImage) -> Bright:
+    """Add the stripe into the ambient image ``e`` (in place); returns where the sum may saturate."""
+    stripe_box, where, stripe_roi = stripe
+    if where is not None:
+        e[where] += stripe_box  # the stripe image is exactly 0 outside its box
+    if bright is not None:
+        bright = stripe_roi if stripe_roi is not None else bright
+    return bright
+
+
+def sensor_image(
+    e: F32,
+    rig: Rig,
+    side: str,
+    eff: Effects,
+    bright: Bright,
+    rng: np.random.Generator,
+    noise_u16: NDArray[np.uint16] | None = None,
+) -> NDArray[np.uint8]:
+    """Electrons -> 8-bit DN for one camera (works in place on ``e``; ``noise_u16``: see sensor_to_dn)."""
+    spec = rig.camera_spec(side)
+    cam = rig.left if side == "left" else rig.right
+    # vignetting x PRNU in one cached map
+    gain = pixel_gain(cam, spec, eff)
+    return sensor_to_dn(e, spec, eff, rng, bright, gain_map=gain, noise_u16=noise_u16)
+
+
+def section_visibility(
+    world: World, cam2base: FloatArray, rig: Rig, section: SectionTruth | None
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]] | None:
+    """Per key point, whether each camera sees it (None without a section)."""
+    if section is None:
+        return None
+    return _keypoint_visibility(world, cam2base, rig, section.keypoints_cam_mm)
+
+
+def assemble_pair(
+    world: World,
+    cam2base: FloatArray,
+    rig: Rig,
+    section: SectionTruth | None,
+    visibility: tuple[NDArray[np.bool_], NDArray[np.bool_]] | None,
+    left: NDArray[np.uint8],
+    right: NDArray[np.uint8],
+    exposure: float,
+    level: float,
+) -> RenderedPair:
+    """The RenderedPair of two rendered images with its truth."""
     truth = truth_dict(rig, world, section)
-    vis_l = vis_r = None
-    profile = None
-    if section is not None:
-        vis_l, vis_r = _keypoint_visibility(world, cam2base, rig, section.keypoints_cam_mm)
-        profile = section.profile_cam_mm
+    vis_l, vis_r = visibility if visibility is not None else (None, None)
     meta: dict[str, Any] = {
         "exposure": exposure,
         "ambient_fullwell": level,
@@ -1106,14 +1283,14 @@ def render_pair_at(
         "continuous_right": None if section is None else section.continuous_right,
     }
     return RenderedPair(
-        left=images[0],
-        right=images[1],
+        left=left,
+        right=right,
         truth=truth,
         stereo=rig.stereo,
         cam2base=cam2base,
         visible_left=vis_l,
         visible_right=vis_r,
-        profile_cam_mm=profile,
+        profile_cam_mm=None if section is None else section.profile_cam_mm,
         boards=_board_views(world, cam2base, rig),
         meta=meta,
     )

@@ -84,19 +84,27 @@ def bench_render(count: int, seed: int) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------------- cascade
 def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[str, Any]:
-    """The MTCNN cascade on both images of ``count`` rendered pairs: per image and per stage, one thread."""
+    """The MTCNN cascade on both images of ``count`` rendered pairs: per image and per stage, one thread.
+
+    ``wall`` / ``cpu``: ``Cascade.detect`` as the pipeline calls it for the left image. The stages are timed
+    as ``detect`` runs them (one integral image shared by the P-Net band levels and the R-Net / O-Net crops):
+    ``prep`` = stripe band + integral image, ``pnet`` = stage 1 (pyramid, P-Net, NMS), ``rnet``, ``onet``.
+    ``detect_in``: the right image searched only where the left detection can appear (pipeline.py's
+    epipolar region of the left box), as the pipeline does for every pair with a left detection.
+    """
+    import cv2
+
     from simulators.optics import render_random_section
     from station.measure.mtcnn import Cascade
 
     _one_core()
     cascade = Cascade(model_dir)
-    images = []
-    for i in range(count):
-        pair = render_random_section(seed + i)
-        images += [pair.left, pair.right]
+    pairs = [render_random_section(seed + i) for i in range(count)]
+    images = [im for pair in pairs for im in (pair.left, pair.right)]
     cascade.detect(images[0])  # warm the sessions
     wall, cpu = [], []
     stages: dict[str, list[float]] = {"pnet": [], "rnet": [], "onet": []}
+    stages_cpu: dict[str, list[float]] = {"prep": [], "pnet": [], "rnet": [], "onet": []}
     candidates: dict[str, list[int]] = {"pnet": [], "rnet": []}
     for image in images:
         c0, t0 = time.process_time(), time.perf_counter()
@@ -104,23 +112,44 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         prepared = cascade.prepare(image)
-        t0 = time.perf_counter()
-        b1 = cascade.stage1(prepared)
-        t1 = time.perf_counter()
-        b2 = cascade.stage2(prepared, b1)
-        t2 = time.perf_counter()
-        cascade.stage3(prepared, b2)
-        t3 = time.perf_counter()
-        stages["pnet"].append(t1 - t0)
-        stages["rnet"].append(t2 - t1)
-        stages["onet"].append(t3 - t2)
+        c0 = time.process_time()
+        band = cascade.find_band(prepared)
+        integral = cv2.integral(prepared)
+        c1, t1 = time.process_time(), time.perf_counter()
+        b1 = cascade.stage1(prepared, band, integral)
+        c2, t2 = time.process_time(), time.perf_counter()
+        b2 = cascade.stage2(prepared, b1, integral)
+        c3, t3 = time.process_time(), time.perf_counter()
+        cascade.stage3(prepared, b2, integral)
+        c4, t4 = time.process_time(), time.perf_counter()
+        for name, c_s, t_s in (
+            ("pnet", c2 - c1, t2 - t1),
+            ("rnet", c3 - c2, t3 - t2),
+            ("onet", c4 - c3, t4 - t3),
+        ):
+            stages[name].append(t_s)
+            stages_cpu[name].append(c_s)
+        stages_cpu["prep"].append(c1 - c0)
         candidates["pnet"].append(len(b1))
         candidates["rnet"].append(len(b2))
+    # detect_in on each right image, in the region the pipeline derives from the left detection
+    from station.measure.pipeline import BeadMeasurer
+
+    detect_in_cpu: list[float] = []
+    for pair in pairs:
+        found = cascade.detect(pair.left)
+        region = BeadMeasurer(pair.stereo, cascade)._transfer_box(found[0].box_px, "left") if found else None
+        if region is not None:
+            c0 = time.process_time()
+            cascade.detect_in(pair.right, region)
+            detect_in_cpu.append(time.process_time() - c0)
     settings = {
         "min_size_px": cascade.min_size_px,
         "thresholds": list(cascade.thresholds),
         "factor": cascade.factor,
         "stripe_band": bool(getattr(cascade, "stripe_band", False)),
+        "band_margin": getattr(cascade, "band_margin", None),
+        "max_size_px": getattr(cascade, "max_size_px", None),
     }
     return {
         "bench": "cascade",
@@ -132,7 +161,9 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
         "wall": summary_ms(wall),
         "cpu": summary_ms(cpu),
         "stages_wall": {k: summary_ms(v) for k, v in stages.items()},
+        "stages_cpu": {k: summary_ms(v) for k, v in stages_cpu.items()},
         "candidates_median": {k: float(np.median(v)) for k, v in candidates.items()},
+        "detect_in_cpu": summary_ms(detect_in_cpu),
     }
 
 
@@ -179,24 +210,53 @@ def bench_serial(count: int) -> dict[str, Any]:
     return {"bench": "serial", "machine": machine(), "round_trip": rows}
 
 
+RENDER_THREADS = 2  # the virtual camera renders its two cameras concurrently (simulators.optics.concurrent)
+
+
 def _constant(pose: Any) -> Callable[[], Any]:
     return lambda: pose
 
 
-def bench_trigger_to_pair(count: int, seed: int) -> dict[str, Any]:
+GIL_SWITCH_INTERVAL_S = 0.001
+
+
+@contextmanager
+def _switch_interval(seconds: float | None) -> Iterator[None]:
+    """The interpreter's thread switch interval for a while (None: leave it)."""
+    before = sys.getswitchinterval()
+    if seconds is not None:
+        sys.setswitchinterval(seconds)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(before)
+
+
+def bench_trigger_to_pair(
+    count: int, seed: int, switch_interval_s: float | None = GIL_SWITCH_INTERVAL_S
+) -> dict[str, Any]:
     """Laser on, trigger, laser off through the board; the frame pair through the virtual camera and the
     ``net`` camera driver, rendering included: what a section's capture costs in the simulated cell.
 
     Each trigger sees a different random section (scenes differ in cost by a factor of two), and the same
-    scene is then rendered alone, so the wire's share of the latency is the difference.
+    scene is then rendered alone, so the wire's share of the latency is the difference. The camera server
+    renders as a camera does, its two cameras at once: two threads (the server's render thread and one
+    worker, ``simulators.optics.concurrent``), one OpenCV thread each; so this figure uses two cores,
+    unlike the per-core figures of the other benches (``render_threads`` in the result says so).
+
+    The board emulator, the driver and the camera server are three devices in a cell but share one
+    interpreter here: with Python's default 5 ms switch interval, the laser-off exchange after the trigger
+    waits for the render threads to hand over the GIL. ``switch_interval_s`` (1 ms by default; None: the
+    interpreter's) keeps that artefact small; ``board_exchanges`` shows what the exchanges took.
     """
     from simulators.camera import VirtualStereoCameraServer
     from simulators.optics import random_section_scene
     from station.config import DeviceConfig, build_device
 
     _one_core()
-    trigger_to_pair, render_only = [], []
-    with _emulator("socket://127.0.0.1:0") as emulator:
+    trigger_to_pair, render_only, board_part = [], [], []
+    render_cpu, render_lane_cpu = [], []
+    with _switch_interval(switch_interval_s), _emulator("socket://127.0.0.1:0") as emulator:
         board = _board(emulator.url, heartbeat_ms=100)
         try:
             for i in range(count + 1):
@@ -218,24 +278,39 @@ def bench_trigger_to_pair(count: int, seed: int) -> dict[str, Any]:
                     board.set_laser(True, 100.0)
                     event = board.trigger(300, 0)
                     board.set_laser(False)
+                    board_s = time.perf_counter() - t0
                     camera.wait_pair(event.trigger_id, timeout_s=30.0)
                     elapsed_s = time.perf_counter() - t0
-                    t0 = time.perf_counter()
+                    cpu0, own0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
                     server.render(cam2base, laser_on=True)
                     alone_s = time.perf_counter() - t0
+                    cpu_s, own_s = time.process_time() - cpu0, time.thread_time() - own0
                 finally:
                     camera.close()
                     server.stop()
                 if i:  # the first pair warms the renderer's caches
                     trigger_to_pair.append(elapsed_s)
                     render_only.append(alone_s)
+                    board_part.append(board_s)
+                    render_cpu.append(cpu_s)
+                    # the busier of the two threads (this one, and the worker: the rest of the CPU time)
+                    render_lane_cpu.append(max(own_s, cpu_s - own_s))
         finally:
             board.close()
     return {
         "bench": "trigger",
         "machine": machine(),
-        "trigger_to_pair": summary_ms(trigger_to_pair),
-        "render_only": summary_ms(render_only),
+        "render_threads": RENDER_THREADS,
+        "switch_interval_s": switch_interval_s,
+        # in the figures themselves too: ``station bench io`` prints only these two
+        "trigger_to_pair": {**summary_ms(trigger_to_pair), "render_threads": RENDER_THREADS},
+        "render_only": {**summary_ms(render_only), "render_threads": RENDER_THREADS},
+        # laser on, trigger, laser off (part of trigger_to_pair)
+        "board_exchanges": summary_ms(board_part),
+        # CPU per rendered pair, both threads; and of the busier thread: what the render takes on two free
+        # cores (less on a loaded machine than the wall times above, which count waiting for a core)
+        "render_cpu": summary_ms(render_cpu),
+        "render_busier_thread_cpu": summary_ms(render_lane_cpu),
     }
 
 

@@ -1,4 +1,8 @@
-"""The virtual camera with its default renderer (the optical cell simulator), end to end over the wire."""
+"""The virtual camera with its default renderer (the optical cell simulator), end to end over the wire.
+
+The default renderer renders the two cameras concurrently (``render_pair_at(..., parallel=True)``), so
+the served pair is exactly that render for the server's seed.
+"""
 
 from __future__ import annotations
 
@@ -38,7 +42,9 @@ def test_default_renderer_serves_the_rendered_scene(tmp_path: Path) -> None:
         finally:
             camera.close()
             server.stop()
-    expected = render_pair_at(world, cam2base, rig, np.random.default_rng(11), laser_on=True)
+    expected = render_pair_at(world, cam2base, rig, np.random.default_rng(11), laser_on=True, parallel=True)
     assert pair.trigger_id == event.trigger_id
     assert np.array_equal(pair.left, expected.left) and np.array_equal(pair.right, expected.right)
     assert pair.meta["truth"]["image_size"] == list(expected.truth["image_size"])
+    assert pair.meta["truth"]["keypoints_left_px"] == expected.truth["keypoints_left_px"]
+    assert pair.left.flags.writeable  # the client's images are its own
