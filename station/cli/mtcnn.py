@@ -86,13 +86,15 @@ def _pct(value: float | None) -> str:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from station.train.evaluate import dataset_pairs, evaluate_cascade, iter_dataset
+    from station.train.evaluate import dataset_glues, dataset_pairs, evaluate_cascade, iter_dataset
 
     if args.limit is not None and args.limit < 1:
         raise InputError(f"--limit: expected a number of pairs >= 1, got {args.limit}")
     pairs = dataset_pairs(args.data)  # refuse a missing or empty folder before loading the models
     cascade = _cascade(args)
-    metrics = evaluate_cascade(cascade, iter_dataset(args.data, max_pairs=args.limit))
+    glues = dataset_glues(args.data, max_pairs=args.limit)
+    metrics = evaluate_cascade(cascade, iter_dataset(args.data, max_pairs=args.limit), groups=glues)
+    metrics["per_glue"] = metrics.pop("per_group")
     doc = _finite(
         {
             "data": str(args.data),
@@ -113,6 +115,11 @@ def _eval(args: argparse.Namespace) -> int:
         f"models {doc['models']}"
     )
     print(f"recall    {_pct(doc['recall'])}   precision {_pct(doc['precision'])}   (IoU >= 0.5)")
+    for glue, g in doc["per_glue"].items():
+        print(
+            f"  {glue:<8s} {g['beads']:4d} beads   recall {_pct(g['recall'])}   "
+            f"precision {_pct(g['precision'])}"
+        )
     print("key-point error before refinement (px):")
     for name, stats in doc["keypoint_error_px"].items():
         print(
@@ -125,7 +132,8 @@ def _eval(args: argparse.Namespace) -> int:
         f"(p95 {wall['p95']:.1f} / {cpu['p95']:.1f} ms)"
     )
     if doc["missed"]:
-        print(f"missed: {', '.join(doc['missed'])}")
+        more = doc["missed_count"] - len(doc["missed"])
+        print(f"missed: {', '.join(doc['missed'])}" + (f" and {more} more" if more > 0 else ""))
     return 0
 
 

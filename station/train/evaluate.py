@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +88,17 @@ def iter_dataset(folder: Path | str, max_pairs: int | None = None) -> Iterator[t
     return _items(docs)
 
 
+def dataset_glues(folder: Path | str, max_pairs: int | None = None) -> dict[str, str]:
+    """Item name (as :func:`iter_dataset` names it) -> the pair's glue kind, for a per-glue breakdown."""
+    docs = dataset_pairs(folder)[:max_pairs] if max_pairs is not None else dataset_pairs(folder)
+    glues: dict[str, str] = {}
+    for doc_path in docs:
+        glue = str(_read_truth(doc_path).get("glue", "unknown"))
+        for side, _ in SIDES:
+            glues[f"{doc_path.stem}_{side}"] = glue
+    return glues
+
+
 def _items(docs: list[Path]) -> Iterator[tuple[str, np.ndarray, Truth]]:
     for doc_path in docs:
         doc = _read_truth(doc_path)
@@ -113,12 +124,19 @@ def _time_stats_ms(times_s: list[float]) -> dict[str, float]:
     return {"median": float(np.median(t) * 1e3), "p95": float(np.percentile(t, 95) * 1e3)}
 
 
-def evaluate_cascade(cascade: Cascade, items: Iterable[tuple[str, np.ndarray, Truth]]) -> dict[str, Any]:
+def evaluate_cascade(
+    cascade: Cascade,
+    items: Iterable[tuple[str, np.ndarray, Truth]],
+    groups: Mapping[str, str] | None = None,
+) -> dict[str, Any]:
     """Recall, precision, per-point key-point error (median, p95, max in px) and time per image.
 
     Time per image is wall time (``time_per_image_ms``) and process CPU time (``cpu_time_per_image_ms``,
     the fairer figure on a loaded machine) of ``cascade.detect`` alone, not of reading the files.
+    ``groups`` (item name -> group, e.g. the glue kind) adds ``per_group`` recall and precision: which
+    kind of bead the misses are is what decides the next training data.
     """
+    per_group: dict[str, dict[str, int]] = {}
     n_truth = n_hit = n_det = n_false = 0
     errors: list[np.ndarray] = []
     times_s: list[float] = []
@@ -132,6 +150,14 @@ def evaluate_cascade(cascade: Cascade, items: Iterable[tuple[str, np.ndarray, Tr
         hit, false = match(dets, truth)
         n_det += len(dets)
         n_false += false
+        if groups is not None:
+            g = per_group.setdefault(
+                groups.get(name, "unknown"), dict.fromkeys(("beads", "hits", "dets", "false"), 0)
+            )
+            g["dets"] += len(dets)
+            g["false"] += false
+            g["beads"] += truth.box_px is not None
+            g["hits"] += hit is not None
         if truth.box_px is not None:
             n_truth += 1
             if hit is None:
@@ -160,4 +186,19 @@ def evaluate_cascade(cascade: Cascade, items: Iterable[tuple[str, np.ndarray, Tr
         "time_per_image_ms": _time_stats_ms(times_s),
         "cpu_time_per_image_ms": _time_stats_ms(cpu_s),
         "missed": misses[:20],
+        "missed_count": len(misses),
+        **(
+            {"per_group": {k: _group_figures(v) for k, v in sorted(per_group.items())}}
+            if groups is not None
+            else {}
+        ),
+    }
+
+
+def _group_figures(counts: dict[str, int]) -> dict[str, Any]:
+    return {
+        "beads": counts["beads"],
+        "recall": counts["hits"] / counts["beads"] if counts["beads"] else float("nan"),
+        "precision": (counts["dets"] - counts["false"]) / counts["dets"] if counts["dets"] else float("nan"),
+        "false_detections": counts["false"],
     }

@@ -143,6 +143,9 @@ def test_eval_reports_recall_precision_per_point_errors_and_time(
         assert 0.0 <= stats["median_px"] <= stats["p95_px"] <= stats["max_px"]
     assert doc["time_per_image_ms"]["median"] > 0.0 and doc["cpu_time_per_image_ms"]["median"] > 0.0
     assert doc["thresholds"] == [0.6, 0.7, 0.7] and doc["match_iou"] == 0.5
+    glues = {t["glue"] for t in truths.values() if t["bead_present"]}
+    assert glues <= set(doc["per_glue"])
+    assert sum(g["beads"] for g in doc["per_glue"].values()) == doc["beads"]
 
     assert main(["mtcnn", "eval", "--data", str(rendered), "--limit", "1"]) == 0
     out = capsys.readouterr().out

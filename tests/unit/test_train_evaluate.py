@@ -48,6 +48,27 @@ def test_recall_precision_and_per_point_errors() -> None:
     assert errs["B"]["median_px"] == pytest.approx(2.0)
     assert errs["D"]["max_px"] == pytest.approx(5.0)
     assert errs["C"]["p95_px"] == 0.0
+    assert doc["missed_count"] == 1 and "per_group" not in doc
+
+
+def test_per_group_recall_and_precision() -> None:
+    truth = Truth(np.array([28.0, 20.0, 72.0, 28.0]), KP)
+    good = Detection((28.0, 20.0, 72.0, 29.0), 0.99, KP)
+    wrong_place = Detection((200.0, 200.0, 240.0, 210.0), 0.95, KP)
+    cascade = _Scripted([[good], [wrong_place], [good, wrong_place], []])
+    image = np.zeros((64, 100), np.uint8)
+    items = [
+        ("w1", image, truth),
+        ("w2", image, truth),
+        ("b1", image, truth),
+        ("b2", image, Truth(None, None)),
+    ]
+    groups = {"w1": "white", "w2": "white", "b1": "black", "b2": "black"}
+    doc = evaluate_cascade(cast(Cascade, cascade), items, groups=groups)
+    white, black = doc["per_group"]["white"], doc["per_group"]["black"]
+    assert white["beads"] == 2 and white["recall"] == pytest.approx(0.5) and white["precision"] == 0.5
+    assert black["beads"] == 1 and black["recall"] == 1.0 and black["precision"] == 0.5
+    assert white["false_detections"] == 1 and black["false_detections"] == 1
 
 
 def test_iter_dataset_reads_both_sides_in_the_renderer_layout(tmp_path: Path) -> None:
