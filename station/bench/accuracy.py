@@ -131,17 +131,18 @@ class MemoDetector:
             self.pair_detect_ms += 1e3 * (time.thread_time() - c0)
         return self._cache[key]
 
-    def detect_in(self, image: Any, region_px: Any) -> Any:
+    def detect_in(self, image: Any, region_px: Any, window_px: Any = None) -> Any:
         """The stereo search of the pipeline (the right image inside the left box's epipolar band)."""
         from station.bench.synthetic import PerturbedTruthDetector
 
         inner = getattr(self.inner, "detect_in", None)
         if inner is None:
             return self.detect(image)
-        key = (PerturbedTruthDetector.fingerprint(image), tuple(float(v) for v in region_px))
+        window = None if window_px is None else tuple(float(v) for v in window_px)
+        key = (PerturbedTruthDetector.fingerprint(image), tuple(float(v) for v in region_px), window)
         if key not in self._cache:
             c0 = time.thread_time()
-            self._cache[key] = inner(image, region_px)
+            self._cache[key] = inner(image, region_px) if window is None else inner(image, region_px, window)
             self.pair_detect_ms += 1e3 * (time.thread_time() - c0)
         return self._cache[key]
 

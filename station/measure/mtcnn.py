@@ -1129,14 +1129,19 @@ class Cascade:
         return find_stripe_band(np.asarray(grey, dtype=np.uint8), self.band_settings)
 
     def stage1(
-        self, image: np.ndarray, band: StripeBand | bool | None = True, integral: np.ndarray | None = None
+        self,
+        image: np.ndarray,
+        band: StripeBand | bool | None = True,
+        integral: np.ndarray | None = None,
+        window_px: tuple[float, float] | None = None,
     ) -> np.ndarray:
         """P-Net over the pyramid -> calibrated, squared, fixed boxes (N x 5: x1 y1 x2 y2 score, 1-based).
 
         With ``stripe_band`` on, each level is resampled and scanned only where a window can touch the
         stripe (``band``: True finds it here, a StripeBand is used as given, None scans the whole image).
         The pyramid scales, the cells' values and the box arithmetic are those of the whole image.
-        ``integral``: ``cv2.integral(image)`` if the caller has it.
+        ``integral``: ``cv2.integral(image)`` if the caller has it. ``window_px`` (smallest, largest): scan
+        only the levels whose P-Net window side lies in that range (a bead whose size is already known).
         """
         if band is True:
             band = self.find_band(image)
@@ -1152,6 +1157,8 @@ class Cascade:
         for k, scale in enumerate(pyramid_scales(height, width, self.min_size_px, self.factor)):
             if self.max_size_px is not None and PNET_CELL_PX / scale > self.max_size_px:
                 break  # the scales fall: every later window is larger still
+            if window_px is not None and not window_px[0] <= PNET_CELL_PX / scale <= window_px[1]:
+                continue
             hs, ws = math.ceil(height * scale), math.ceil(width * scale)
             if band is None or integral is None:
                 level = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
@@ -1267,14 +1274,18 @@ class Cascade:
         return self._detect(self.prepare(image_u8), True)
 
     def detect_in(
-        self, image_u8: np.ndarray, region_px: tuple[float, float, float, float]
+        self,
+        image_u8: np.ndarray,
+        region_px: tuple[float, float, float, float],
+        window_px: tuple[float, float] | None = None,
     ) -> list[Detection]:
         """Detections whose P-Net windows can touch ``region_px`` (x1, y1, x2, y2, 0-based, inclusive).
 
         For a search already narrowed down, e.g. where a box seen by the other camera of a stereo pair can
         appear (pipeline.py). The whole cascade runs as in :meth:`detect`, on the same pyramid, with P-Net
         restricted to the region (to the laser stripe inside it with ``stripe_band``; the whole region when
-        no stripe is found there).
+        no stripe is found there) and, with ``window_px`` (smallest, largest side), to the pyramid levels
+        whose window could frame a bead of the size the other camera saw.
         """
         image = self.prepare(image_u8)
         height, width = image.shape[:2]
@@ -1296,11 +1307,13 @@ class Cascade:
                     col1=local.col1 + x1,
                     blocks=None if local.blocks is None else local.blocks + np.array([x1, x1, y1, y1]),
                 )
-        return self._detect(image, band)
+        return self._detect(image, band, window_px)
 
-    def _detect(self, image: np.ndarray, band: StripeBand | bool | None) -> list[Detection]:
+    def _detect(
+        self, image: np.ndarray, band: StripeBand | bool | None, window_px: tuple[float, float] | None = None
+    ) -> list[Detection]:
         integral = cv2.integral(image)  # shared: banded pyramid levels and the R-Net / O-Net crops
-        boxes = self.stage2(image, self.stage1(image, band, integral), integral)
+        boxes = self.stage2(image, self.stage1(image, band, integral, window_px), integral)
         boxes, points = self.stage3(image, boxes, integral)
         result: list[Detection] = []
         for k in range(boxes.shape[0]):

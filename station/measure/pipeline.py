@@ -45,6 +45,10 @@ from station.measure.toes import Section, ToeSettings, safe_analyse_section
 
 METHODS = ("ours", "refined", "cascade")
 
+# The right camera sees the bead at nearly the left camera's scale (same lens, similar depth): its stereo
+# search scans only the pyramid levels whose P-Net window is within this factor of the left box's side.
+STEREO_WINDOW_RATIO = 2.0
+
 
 class StereoCalibration(Protocol):
     """What the pipeline reads of a stereo calibration (station.calibration.files.StereoCalibration).
@@ -426,7 +430,10 @@ class BeadMeasurer:
         if cfg.stereo_search and det_l is not None and detect_in is not None:
             region = self._transfer_box(det_l.box_px, "left")
             if region is not None:
-                found = _best(detect_in(right, region), cfg.min_score)
+                x1, y1, x2, y2 = det_l.box_px
+                side_px = max(x2 - x1, y2 - y1) + 1.0  # the cascade's squared box
+                window_px = (side_px / STEREO_WINDOW_RATIO, side_px * STEREO_WINDOW_RATIO)
+                found = _best(detect_in(right, region, window_px), cfg.min_score)
                 if found is not None:
                     return found
         return _best(self.detector.detect(right), cfg.min_score)

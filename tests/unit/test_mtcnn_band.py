@@ -322,3 +322,21 @@ def test_shipped_settings_scan_every_window_a_bead_can_need() -> None:
     settings = read_settings(default_model_dir())
     assert settings["max_size_px"] is None or settings["max_size_px"] >= 2 * 250
     assert Cascade().max_size_px == settings["max_size_px"]
+
+
+def test_detect_in_with_a_window_range_scans_only_those_levels() -> None:
+    cascade = Cascade(stripe_band=True)
+    image = render_random_section(880004, glue="white", bead_present=True).left
+    h, w = image.shape
+    whole = (0.0, 0.0, w - 1.0, h - 1.0)
+    found = cascade.detect_in(image, whole)
+    assert found
+    x1, y1, x2, y2 = found[0].box_px
+    side = max(x2 - x1, y2 - y1) + 1.0
+    # a range around the bead's own size keeps its detection; one that excludes every level finds nothing
+    near = cascade.detect_in(image, whole, (side / 2.0, side * 2.0))
+    assert near and near[0].box_px == found[0].box_px
+    assert cascade.detect_in(image, whole, (1e4, 2e4)) == []
+    boxes_all = cascade.stage1(cascade.prepare(image))
+    boxes_near = cascade.stage1(cascade.prepare(image), window_px=(side / 2.0, side * 2.0))
+    assert 0 < len(boxes_near) < len(boxes_all)  # fewer P-Net candidates: the point of the range

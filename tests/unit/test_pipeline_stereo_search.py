@@ -21,13 +21,20 @@ class RegionSpy:
         self.inner = inner
         self.region_finds = region_finds
         self.calls: list[tuple[str, Any]] = []
+        self.windows: list[tuple[float, float] | None] = []
 
     def detect(self, image: np.ndarray) -> Any:
         self.calls.append(("detect", None))
         return self.inner.detect(image)
 
-    def detect_in(self, image: np.ndarray, region_px: tuple[float, float, float, float]) -> Any:
+    def detect_in(
+        self,
+        image: np.ndarray,
+        region_px: tuple[float, float, float, float],
+        window_px: tuple[float, float] | None = None,
+    ) -> Any:
         self.calls.append(("detect_in", region_px))
+        self.windows.append(window_px)
         return self.inner.detect(image) if self.region_finds else []
 
 
@@ -51,6 +58,11 @@ def test_the_right_search_region_holds_the_true_right_box_and_skips_the_whole_im
     x1, y1, x2, y2 = spy.calls[1][1]
     bx1, by1, bx2, by2 = pair.truth["bbox_right_px"]
     assert x1 <= bx1 and y1 <= by1 and x2 >= bx2 and y2 >= by2
+    # the pyramid levels searched bracket the bead's size as the right camera sees it
+    window = spy.windows[0]
+    assert window is not None
+    right_side = max(bx2 - bx1, by2 - by1)
+    assert window[0] < right_side < window[1] and window[1] / window[0] == pytest.approx(4.0)
 
 
 def test_a_miss_in_the_region_falls_back_to_the_whole_right_image(pair) -> None:  # type: ignore[no-untyped-def]
