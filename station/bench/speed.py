@@ -217,7 +217,9 @@ def _constant(pose: Any) -> Callable[[], Any]:
     return lambda: pose
 
 
-GIL_SWITCH_INTERVAL_S = 0.001
+# None: the interpreter's own 5 ms. A 1 ms interval made the laser-off exchange a few ms faster but cost
+# the two render threads 12-15 ms per pair in GIL hand-overs (77 against 60-64 ms median, 2026-12-13).
+GIL_SWITCH_INTERVAL_S: float | None = None
 
 
 @contextmanager
@@ -245,9 +247,10 @@ def bench_trigger_to_pair(
     unlike the per-core figures of the other benches (``render_threads`` in the result says so).
 
     The board emulator, the driver and the camera server are three devices in a cell but share one
-    interpreter here: with Python's default 5 ms switch interval, the laser-off exchange after the trigger
-    waits for the render threads to hand over the GIL. ``switch_interval_s`` (1 ms by default; None: the
-    interpreter's) keeps that artefact small; ``board_exchanges`` shows what the exchanges took.
+    interpreter here, so the laser-off exchange after the trigger waits for the render threads to hand
+    over the GIL (``board_exchanges`` shows what the exchanges took, about 6 ms). ``switch_interval_s``
+    (None, the interpreter's 5 ms, by default) trades that against the render threads' hand-overs: 1 ms
+    shortens the exchanges but lengthens the pair by more.
     """
     from simulators.camera import VirtualStereoCameraServer
     from simulators.optics import random_section_scene
