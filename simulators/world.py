@@ -512,16 +512,6 @@ class Bead:
         """Wavenumbers (rad/mm), phases and amplitudes (T x 2: width, height) of all variation terms."""
         return _variation_arrays(self.width_variation, self.height_variation)
 
-    def _variation(self, s: FloatArray, terms: tuple[tuple[float, float, float], ...]) -> FloatArray:
-        out = np.ones_like(s)
-        for amp, wavelength, phase in terms:
-            arg = s * (2 * np.pi / wavelength)
-            arg += phase
-            np.sin(arg, out=arg)
-            arg *= amp
-            out += arg
-        return out
-
     def profile_at(self, s: ArrayLike, seam_length_mm: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Width (mm), height (mm) and lateral offset (mm) of the bead at arclength ``s``."""
         sa = np.asarray(s, dtype=np.float64)

@@ -170,68 +170,6 @@ def _minimax(problem: PointProblem, settings: RefineSettings, sigma_epipolar_px:
     return np.clip(k, problem.lo, problem.hi)
 
 
-def _weighted_system(
-    k0: FloatArray,
-    lines: FloatArray,
-    cents: FloatArray,
-    has: NDArray[np.bool_],
-    across: FloatArray,
-    cfg: RefineSettings,
-    sigma_epipolar_px: float,
-) -> tuple[FloatArray, FloatArray]:
-    """The ``weighted`` normal equations Q K = b of every point (n x 2 x 2, n x 2)."""
-    w1 = 1.0 / cfg.sigma_cnn_px**2
-    w2 = 1.0 / sigma_epipolar_px**2
-    w3 = np.where(has, 1.0 / cfg.sigma_centroid_px**2, 0.0)
-    n, c = lines[:, :2], lines[:, 2]
-    q = (
-        w1 * np.eye(2)[None]
-        + w2 * n[:, :, None] * n[:, None, :]
-        + w3[:, None, None] * np.outer(across, across)
-    )
-    kc = np.where(has[:, None], cents, k0)
-    b = w1 * k0 - w2 * c[:, None] * n + (w3 * (kc @ across))[:, None] * across[None, :]
-    return q, b
-
-
-def _weighted_batch(
-    k0: FloatArray,
-    lines: FloatArray,
-    cents: FloatArray,
-    has: NDArray[np.bool_],
-    across: FloatArray,
-    cfg: RefineSettings,
-    sigma_epipolar_px: float,
-) -> FloatArray:
-    """The ``weighted`` solution of every point at once, ignoring the box (checked by the caller)."""
-    q, b = _weighted_system(k0, lines, cents, has, across, cfg, sigma_epipolar_px)
-    out: FloatArray = np.asarray(np.linalg.solve(q, b[:, :, None])[:, :, 0], dtype=np.float64)
-    return out
-
-
-def _box_qp_batch(q: FloatArray, b: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
-    """:func:`_box_qp` for many points at once (q: n x 2 x 2, b, lo, hi: n x 2), the same rule: the
-    unconstrained optimum if it is inside the box, else the best of the four edge optima (the first on ties).
-    """
-    k = np.linalg.solve(q, b[:, :, None])[:, :, 0]
-    inside = np.all((k >= lo) & (k <= hi), axis=1)
-    cands = np.empty((len(q), 4, 2))
-    for j, (fixed, bound) in enumerate(((0, lo), (0, hi), (1, lo), (1, hi))):
-        free = 1 - fixed
-        value = bound[:, fixed]
-        cands[:, j, fixed] = value
-        cands[:, j, free] = np.clip(
-            (b[:, free] - q[:, free, fixed] * value) / q[:, free, free], lo[:, free], hi[:, free]
-        )
-    cost = 0.5 * np.einsum("nci,nij,ncj->nc", cands, q, cands) - np.einsum("nci,ni->nc", cands, b)
-    cost = np.where(np.isnan(cost), np.inf, cost)
-    pick = np.argmin(cost, axis=1)
-    best = cands[np.arange(len(q)), pick]
-    best = np.where(np.isfinite(cost.min(axis=1))[:, None], best, np.clip(k, lo, hi))
-    out: FloatArray = np.where(inside[:, None], k, best)
-    return out
-
-
 # ----------------------------------------------------------------------------------- pixel conversions
 
 

@@ -90,14 +90,6 @@ class Section:
     inlier_fraction: float
     flags: list[str] = field(default_factory=list)
 
-    def to_3d(self, s: FloatArray, r: FloatArray) -> FloatArray:
-        out: FloatArray = (
-            self.plane_origin_mm[None, :]
-            + np.asarray(s)[:, None] * self.axis_s[None, :]
-            + np.asarray(r)[:, None] * self.axis_r[None, :]
-        )
-        return out
-
 
 def fit_plane(
     points_mm: FloatArray, tol_mm: float, iterations: int = 3

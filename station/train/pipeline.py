@@ -175,29 +175,28 @@ class StageCache:
         (self.folder / f"{stage}-{key}.json").write_text(json.dumps(record, default=float))
 
 
-def derive_min_size_px(store: ImageStore, seeds: list[int]) -> float:
+def squared_bead_sides_px(items: list[tuple[np.ndarray, Truth]]) -> list[float]:
+    """Side of every bead's squared truth box (px) in the training items (a flip keeps the side)."""
+    return [
+        float(sq[2] - sq[0] + 1)
+        for _, truth in items
+        if truth.box_px is not None
+        for sq in [squared_truth_box(truth.box_px)]
+    ]
+
+
+def derive_min_size_px(sides_px: list[float]) -> float:
     """Smallest squared bead side in the training images x 0.8 (bounded below by the 12-px cell)."""
-    sides = []
-    for _, truth in store.items(seeds, flip_seed=0):
-        if truth.box_px is not None:
-            sq = squared_truth_box(truth.box_px)
-            sides.append(float(sq[2] - sq[0] + 1))
-    return max(12.0, float(np.floor(0.8 * min(sides)))) if sides else 20.0
+    return max(12.0, float(np.floor(0.8 * min(sides_px)))) if sides_px else 20.0
 
 
-def derive_max_size_px(store: ImageStore, seeds: list[int]) -> float | None:
+def derive_max_size_px(sides_px: list[float]) -> float | None:
     """Twice the widest squared bead side in the training images, up to a multiple of 50 px.
 
     Pyramid levels whose P-Net window is larger than that cannot produce a bead box the later stages keep,
     so the cascade skips them (``max_size_px`` in cascade.json); None when there is no bead to size it by.
     """
-    sides = [
-        float(sq[2] - sq[0] + 1)
-        for _, truth in store.items(seeds, flip_seed=0)
-        if truth.box_px is not None
-        for sq in [squared_truth_box(truth.box_px)]
-    ]
-    return float(50.0 * np.ceil(2.0 * max(sides) / 50.0)) if sides else None
+    return float(50.0 * np.ceil(2.0 * max(sides_px) / 50.0)) if sides_px else None
 
 
 def stage_samples(
@@ -268,7 +267,8 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
         items = list(store.items(seeds, flip_seed=config.seed))
         for stage in ("pnet", "rnet", "onet"):  # placeholders so mining can open the folder; overwritten
             export_onnx(build(stage), stage, models_dir / f"{stage}.onnx")
-        min_size = config.min_size_px or derive_min_size_px(store, seeds)
+        bead_sides_px = squared_bead_sides_px(items)
+        min_size = config.min_size_px or derive_min_size_px(bead_sides_px)
         cache = StageCache(config.work_dir / "cache")
         upstream = ""
         for k, stage in enumerate(("pnet", "rnet", "onet")):
@@ -345,7 +345,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             "factor": 0.709,
             "stripe_band": True,  # bead models: P-Net only where a window can touch the laser stripe
             "band_margin": 0.0,  # only windows touching the stripe span (no detection lost, 500 pairs)
-            "max_size_px": derive_max_size_px(store, seeds),
+            "max_size_px": derive_max_size_px(bead_sides_px),
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

@@ -162,8 +162,8 @@ def test_iteration_count_is_bounded_and_reported(synthetic) -> None:  # type: ig
     assert res.stop_threshold_px == pytest.approx(1e-9)
 
 
-def test_batched_and_scalar_box_solvers_equal_the_exact_one() -> None:
-    from station.measure.refine import _box_qp_batch, _box_qp_point
+def test_scalar_box_solver_equals_the_exact_one() -> None:
+    from station.measure.refine import _box_qp_point
 
     rng = np.random.default_rng(3)
     qs, bs, los, his = [], [], [], []
@@ -177,10 +177,8 @@ def test_batched_and_scalar_box_solvers_equal_the_exact_one() -> None:
         los.append(lo)
         his.append(lo + rng.uniform(0.1, 3.0, 2))
     q, b, lo, hi = (np.array(v) for v in (qs, bs, los, his))
-    batch = _box_qp_batch(q, b, lo, hi)
     for i in range(len(q)):
         exact = _box_qp(q[i], b[i], lo[i], hi[i])
-        np.testing.assert_allclose(batch[i], exact, atol=1e-9)
         k = np.linalg.solve(q[i], b[i])
         if np.any((k < lo[i]) | (k > hi[i])):
             qq = (q[i, 0, 0], q[i, 0, 1], q[i, 1, 0], q[i, 1, 1])
