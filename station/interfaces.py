@@ -109,6 +109,10 @@ class Robot(Protocol):
         """Unlock a latched protective or emergency stop once its cause is cleared (the arm stays put)."""
         ...
 
+    def set_tcp(self, tcp2flange: FloatArray) -> None:
+        """Make the controller's tool offset the cell config's, so poses and moves mean the same TCP."""
+        ...
+
     def close(self) -> None: ...
 
 

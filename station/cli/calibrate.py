@@ -170,6 +170,7 @@ def _hand_eye_online(args: argparse.Namespace, board: Any, stereo: Any, truth: A
     from station.calibration.pose_plan import KinematicIK, PlanSettings
     from station.config import build_device, load_config
     from station.errors import ConfigError, InputError
+    from station.run.session import apply_tool_offset
 
     if board is None:
         raise InputError("calibrate hand-eye --config: give the board with --board")
@@ -194,6 +195,7 @@ def _hand_eye_online(args: argparse.Namespace, board: Any, stereo: Any, truth: A
                 truth = he_cal.cam2tcp
         robot = build_device("robot", cfg.devices.robot)
         devices.append(robot)
+        apply_tool_offset(robot, cfg)  # cam2tcp is solved for, and later used with, this TCP
         io = build_device("io_board", cfg.devices.io_board)
         devices.append(io)
         camera = build_device("camera", cfg.devices.camera)

@@ -55,6 +55,7 @@ def open_devices(config: CellConfig) -> Devices:
         built.append(camera)
         robot = build_device("robot", config.devices.robot)
         built.append(robot)
+        apply_tool_offset(robot, config)
     except BaseException:
         for dev in reversed(built):
             try:
@@ -63,6 +64,13 @@ def open_devices(config: CellConfig) -> Devices:
                 log.error("closing a device after a failed start: %s", exc)
         raise
     return Devices(robot, board, camera)
+
+
+def apply_tool_offset(robot: Robot, config: CellConfig) -> None:
+    """Push ``robot.tcp2flange`` to the controller: every pose the station reads and every move it sends
+    is of that TCP, and a tool offset left on the pendant would shift all of them without an error."""
+    robot.set_tcp(config.tcp2flange)
+    log.info("robot TCP set to the config's tcp2flange %s", list(config.robot.tcp2flange))
 
 
 def file_sha256(path: Path) -> str:

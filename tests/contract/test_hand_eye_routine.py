@@ -93,6 +93,9 @@ class FakeRobot:
     def acknowledge_stop(self) -> None:
         self.state = SafetyState.NORMAL
 
+    def set_tcp(self, tcp2flange: FloatArray) -> None:
+        pass
+
     def close(self) -> None:
         pass
 

@@ -161,6 +161,9 @@ class FakeRobot:
     def acknowledge_stop(self) -> None:
         self.state = SafetyState.NORMAL
 
+    def set_tcp(self, tcp2flange: FloatArray) -> None:
+        self.tcp2flange = np.array(tcp2flange)
+
     def close(self) -> None:
         self.closed = True
 
