@@ -2,7 +2,8 @@
 
 The recipe is validated (parse, static checks, duration estimate) before anything moves. Ctrl-C once
 stops cleanly (the current section is finished and measured, the arm retracts; resumable with
-``--resume``); twice aborts (the arm halts at once).
+``--resume``); twice aborts (the arm halts at once). Pause and resume: ``p`` / ``r`` and Enter on the
+terminal, or SIGUSR1 / SIGUSR2 (station/cli/_operator.py).
 """
 
 from __future__ import annotations
@@ -136,6 +137,7 @@ def summary_doc(summary: Any, report: dict[str, Any] | None) -> dict[str, Any]:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from station.cli._operator import HINT, install_signals, start_reader
     from station.cli._output import emit_json
     from station.cli.version import versions
     from station.config import load_config, resolved_devices
@@ -211,6 +213,10 @@ def _run(args: argparse.Namespace) -> int:
                 result["error"] = exc
 
         previous = signal.signal(signal.SIGINT, on_sigint)
+        restore_signals = install_signals(engine)
+        if sys.stdin.isatty():
+            print(HINT, file=out)
+            start_reader(sys.stdin, engine, out)
         try:
             worker = threading.Thread(target=target, name="run-engine")
             worker.start()
@@ -218,6 +224,7 @@ def _run(args: argparse.Namespace) -> int:
                 worker.join(0.2)
         finally:
             signal.signal(signal.SIGINT, previous)
+            restore_signals()
         if "error" in result:
             raise result["error"]
         summary = result["summary"]
