@@ -133,16 +133,27 @@ class MemoDetector:
 
     def detect_in(self, image: Any, region_px: Any, window_px: Any = None) -> Any:
         """The stereo search of the pipeline (the right image inside the left box's epipolar band)."""
-        from station.bench.synthetic import PerturbedTruthDetector
-
         inner = getattr(self.inner, "detect_in", None)
         if inner is None:
             return self.detect(image)
         window = None if window_px is None else tuple(float(v) for v in window_px)
-        key = (PerturbedTruthDetector.fingerprint(image), tuple(float(v) for v in region_px), window)
+        args = (region_px,) if window is None else (region_px, window)
+        return self._cached("in", inner, image, args)
+
+    def detect_near(self, image: Any, region_px: Any, side_px: float) -> Any:
+        """The pipeline's ``stereo_near`` shortcut (R-Net / O-Net on squares where the band crosses)."""
+        inner = getattr(self.inner, "detect_near", None)
+        if inner is None:
+            return []
+        return self._cached("near", inner, image, (region_px, float(side_px)))
+
+    def _cached(self, kind: str, call: Any, image: Any, args: tuple[Any, ...]) -> Any:
+        from station.bench.synthetic import PerturbedTruthDetector
+
+        key = (kind, PerturbedTruthDetector.fingerprint(image), repr(args))
         if key not in self._cache:
             c0 = time.thread_time()
-            self._cache[key] = inner(image, region_px) if window is None else inner(image, region_px, window)
+            self._cache[key] = call(image, *args)
             self.pair_detect_ms += 1e3 * (time.thread_time() - c0)
         return self._cache[key]
 

@@ -91,6 +91,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
     ``prep`` = stripe band + integral image, ``pnet`` = stage 1 (pyramid, P-Net, NMS), ``rnet``, ``onet``.
     ``detect_in``: the right image searched only where the left detection can appear (pipeline.py's
     epipolar region of the left box), as the pipeline does for every pair with a left detection.
+    ``detect_near``: R-Net / O-Net alone on squares of the left box's size there (``stereo_near``).
     """
     import cv2
 
@@ -136,6 +137,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
     from station.measure.pipeline import BeadMeasurer
 
     detect_in_cpu: list[float] = []
+    detect_near_cpu: list[float] = []
     for pair in pairs:
         found = cascade.detect(pair.left)
         region = BeadMeasurer(pair.stereo, cascade)._transfer_box(found[0].box_px, "left") if found else None
@@ -143,6 +145,10 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
             c0 = time.process_time()
             cascade.detect_in(pair.right, region)
             detect_in_cpu.append(time.process_time() - c0)
+            x1, y1, x2, y2 = found[0].box_px
+            c0 = time.process_time()
+            cascade.detect_near(pair.right, region, max(x2 - x1, y2 - y1) + 1.0)
+            detect_near_cpu.append(time.process_time() - c0)
     settings = {
         "min_size_px": cascade.min_size_px,
         "thresholds": list(cascade.thresholds),
@@ -164,6 +170,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
         "stages_cpu": {k: summary_ms(v) for k, v in stages_cpu.items()},
         "candidates_median": {k: float(np.median(v)) for k, v in candidates.items()},
         "detect_in_cpu": summary_ms(detect_in_cpu),
+        "detect_near_cpu": summary_ms(detect_near_cpu),
     }
 
 

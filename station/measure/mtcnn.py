@@ -34,6 +34,10 @@ Speed (the same detections, faster):
   cells that can pass the threshold only.
 - ``max_size_px`` (``cascade.json``; None by default, i.e. every level as published): levels whose P-Net
   window is larger than this are not scanned (the bead models: 2 x the widest bead).
+
+Not the published cascade: :meth:`Cascade.detect_near` runs R-Net and O-Net alone on squares of a size the
+other camera of a stereo pair has already seen, where the stripe crosses its epipolar band (half the time
+of :meth:`Cascade.detect_in`; other boxes than it finds, so pipeline.py uses it only when asked).
 """
 
 from __future__ import annotations
@@ -65,6 +69,10 @@ MAX_BATCH = 32  # a batch runs in chunks this big: 100+ R-Net crops at once spil
 # onnxruntime's float32 Softmax is off the exact sigmoid by ~1e-7, i.e. ~1e-6 in the logit
 LOGIT_MARGIN = 1e-3
 DEFAULT_BAND_MARGIN = 0.5  # stripe band: windows within this many window sides of the stripe are scanned
+NEAR_SHIFT = 0.25  # detect_near: the squares beside the central one are this many sides off it
+# keypoint boxes: final boxes overlapping by more than this share of the smaller one are one bead (a laser
+# line crosses a seam once); on 300 rendered pairs 0.3 removed duplicates without losing a bead
+KEYPOINT_BOX_NMS = 0.3
 
 
 _Cells = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # rows, cols, class values, box offsets
@@ -82,6 +90,8 @@ class Detection:
     box_px: tuple[float, float, float, float]
     score: float
     keypoints_px: np.ndarray | None
+    # O-Net's regressed box where ``box_px`` frames the key points instead (``keypoint_box_margin_px``)
+    regressed_box_px: tuple[float, float, float, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         doc: dict[str, Any] = {"box": [float(v) for v in self.box_px], "score": float(self.score)}
@@ -103,6 +113,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
         "stripe_band": False,
         "band_margin": DEFAULT_BAND_MARGIN,
         "max_size_px": None,
+        "keypoint_box_margin_px": None,
     }
     path = model_dir / SETTINGS_FILE
     if path.is_file():
@@ -112,7 +123,15 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             raise StationError(f"cannot read {path}: {exc}", code=ErrorCode.CONFIG, device="mtcnn") from exc
         if not isinstance(doc, dict):
             raise StationError(f"{path}: expected a JSON object", code=ErrorCode.CONFIG, device="mtcnn")
-        keys = ("min_size_px", "thresholds", "factor", "stripe_band", "band_margin", "max_size_px")
+        keys = (
+            "min_size_px",
+            "thresholds",
+            "factor",
+            "stripe_band",
+            "band_margin",
+            "max_size_px",
+            "keypoint_box_margin_px",
+        )
         settings.update({k: doc[k] for k in keys if k in doc})
     return settings
 
@@ -1067,6 +1086,7 @@ class Cascade:
         stripe_band: bool | None = None,
         band_margin: float | None = None,
         max_size_px: float | None = None,
+        keypoint_box_margin_px: float | None = None,
     ) -> None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         defaults = read_settings(folder)
@@ -1076,6 +1096,11 @@ class Cascade:
         stripe_band = bool(defaults["stripe_band"] if stripe_band is None else stripe_band)
         band_margin = float(defaults["band_margin"] if band_margin is None else band_margin)
         max_size = defaults["max_size_px"] if max_size_px is None else max_size_px
+        kp_margin = (
+            defaults["keypoint_box_margin_px"] if keypoint_box_margin_px is None else keypoint_box_margin_px
+        )
+        if kp_margin is not None and not 0.0 <= float(kp_margin) <= 50.0:
+            raise InputError(f"keypoint_box_margin_px must lie in [0, 50] px, got {kp_margin}")
         if max_size is not None and not float(max_size) >= min_size_px:
             raise InputError(f"max_size_px must be >= min_size_px ({min_size_px}), got {max_size}")
         if not 0.0 <= band_margin <= 10.0:
@@ -1094,6 +1119,8 @@ class Cascade:
         self.band_margin = band_margin
         # levels whose P-Net window is larger than this (source px) are not scanned; None: all (MTCNN)
         self.max_size_px = None if max_size is None else float(max_size)
+        # final box = key-point hull + this margin (None: O-Net's regressed box, MTCNN as published)
+        self.keypoint_box_margin_px = None if kp_margin is None else float(kp_margin)
         self.band_settings = BandSettings()
         t1 = self.thresholds[0]
         self._logit_cut = math.log(t1 / (1.0 - t1)) - LOGIT_MARGIN if 0.0 < t1 < 1.0 else -math.inf
@@ -1269,6 +1296,26 @@ class Cascade:
             points = points[order]
         return np.column_stack([final, score]), points
 
+    def _final(self, boxes: np.ndarray, points: np.ndarray | None) -> list[Detection]:
+        """O-Net's output as detections; with ``keypoint_box_margin_px`` each box frames its key points.
+
+        Why: the bead box is where the stripe runs around its key points, and for a flat bead (160 x 25 px)
+        O-Net's landmarks place it better than its box regression from a 160-px square crop does. Boxes of
+        one bead then overlap and are merged (``KEYPOINT_BOX_NMS``); O-Net's own box stays on the detection
+        (``regressed_box_px``) for a caller that wants its wider reach.
+        """
+        if self.keypoint_box_margin_px is None or points is None or points.shape[0] == 0:
+            return _detections(boxes, points)
+        margin = self.keypoint_box_margin_px
+        framed = np.column_stack([points.min(axis=1) - margin, points.max(axis=1) + margin]) + 1.0  # 1-based
+        keep = nms(framed, boxes[:, 4], KEYPOINT_BOX_NMS, "Min")  # highest score first
+        return [
+            replace(det, regressed_box_px=_box_0based(boxes[k]))
+            for k, det in zip(
+                keep, _detections(np.column_stack([framed, boxes[:, 4]]), points, keep), strict=True
+            )
+        ]
+
     def detect(self, image_u8: np.ndarray) -> list[Detection]:
         """Detections in 0-based pixels, highest score first."""
         return self._detect(self.prepare(image_u8), True)
@@ -1309,16 +1356,90 @@ class Cascade:
                 )
         return self._detect(image, band, window_px)
 
+    def detect_near(
+        self, image_u8: np.ndarray, region_px: tuple[float, float, float, float], side_px: float
+    ) -> list[Detection]:
+        """R-Net and O-Net only, on a few squares of side ``side_px`` around the stripe in ``region_px``.
+
+        Why: in a stereo pair the other camera has already framed the bead, so its size is known and the
+        epipolar band (``region_px``, 0-based, inclusive) crosses the stripe where the bead is; P-Net's scan
+        of the band's pyramid levels is then not needed (pipeline.py's ``stereo_near`` tries this first and
+        falls back to :meth:`detect_in`). The squares sit at the centre of the stripe's span inside the
+        region and NEAR_SHIFT sides off it in each direction; R-Net regresses them onto the bead as it does
+        P-Net's boxes. The crops are cut from the image part the boxes cover (no whole-image integral). Not
+        MTCNN as published: [] when no stripe is found in the region, or nothing passes R-Net and O-Net.
+        """
+        image = self.prepare(image_u8)
+        height, width = image.shape[:2]
+        x1, y1 = max(0, math.floor(region_px[0])), max(0, math.floor(region_px[1]))
+        x2, y2 = min(width - 1, math.ceil(region_px[2])), min(height - 1, math.ceil(region_px[3]))
+        if x2 <= x1 or y2 <= y1 or not side_px >= PNET_CELL_PX:
+            return []
+        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        band = find_stripe_band(np.ascontiguousarray(grey[y1 : y2 + 1, x1 : x2 + 1]), self.band_settings)
+        if band is None:
+            return []
+        cx = x1 + 0.5 * (band.col0 + band.col1) + 1.0  # MATLAB 1-based, as the stages compute
+        cy = y1 + 0.5 * (band.row0 + band.row1) + 1.0
+        step = NEAR_SHIFT * side_px
+        shifts = np.array([[0.0, 0.0], [step, 0.0], [-step, 0.0], [0.0, step], [0.0, -step]])
+        first = np.column_stack([cx + shifts[:, 0], cy + shifts[:, 1]]) - 0.5 * side_px
+        boxes = np.column_stack([first, first + side_px - 1.0, np.ones(len(shifts))])
+        boxes[:, :4] = fix_boxes(boxes[:, :4])
+        window, offset, integral = _local_part(image, boxes)
+        boxes = self.stage2(window, boxes - offset, integral) + offset
+        points: np.ndarray | None = None
+        if boxes.shape[0] > 0:
+            window, offset, integral = _local_part(image, fix_boxes(boxes))
+            boxes, points = self.stage3(window, boxes - offset, integral)
+            boxes = boxes + offset
+            if points is not None:
+                points = points + offset[0, :2].reshape(1, 1, 2)
+        return self._final(boxes, points)
+
     def _detect(
         self, image: np.ndarray, band: StripeBand | bool | None, window_px: tuple[float, float] | None = None
     ) -> list[Detection]:
         integral = cv2.integral(image)  # shared: banded pyramid levels and the R-Net / O-Net crops
         boxes = self.stage2(image, self.stage1(image, band, integral, window_px), integral)
         boxes, points = self.stage3(image, boxes, integral)
-        result: list[Detection] = []
-        for k in range(boxes.shape[0]):
-            x1, y1, x2, y2 = (float(v) - 1.0 for v in boxes[k, :4])
-            kp = None if points is None else points[k].astype(np.float64)
-            result.append(Detection(box_px=(x1, y1, x2, y2), score=float(boxes[k, 4]), keypoints_px=kp))
-        result.sort(key=lambda d: -d.score)
-        return result
+        return self._final(boxes, points)
+
+
+def _box_0based(row: np.ndarray) -> tuple[float, float, float, float]:
+    x1, y1, x2, y2 = (float(v) - 1.0 for v in row[:4])
+    return (x1, y1, x2, y2)
+
+
+def _detections(
+    boxes: np.ndarray, points: np.ndarray | None, order: np.ndarray | None = None
+) -> list[Detection]:
+    """Final stage rows (1-based boxes, score) and key points -> 0-based detections, highest score first
+    (``order``: these rows in this order, already by score)."""
+    rows = np.argsort(-boxes[:, 4], kind="stable") if order is None else order
+    return [
+        Detection(
+            box_px=_box_0based(boxes[k]),
+            score=float(boxes[k, 4]),
+            keypoints_px=None if points is None else points[k].astype(np.float64),
+        )
+        for k in rows
+    ]
+
+
+def _local_part(image: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The image part integer MATLAB boxes cover (clipped to the image), the offset (x, y, x, y, 0) that
+    moves them into it, and its integral image.
+
+    Crops of the shifted boxes from the part are those of the boxes from the whole image (up to float
+    rounding of the smaller integrals): where a box leaves the part it leaves the image, and the zero
+    padding is the same.
+    """
+    height, width = image.shape[:2]
+    c0 = min(width - 1, max(0, int(boxes[:, 0].min()) - 1))
+    r0 = min(height - 1, max(0, int(boxes[:, 1].min()) - 1))
+    c1 = max(c0 + 1, min(width, int(boxes[:, 2].max())))
+    r1 = max(r0 + 1, min(height, int(boxes[:, 3].max())))
+    part = np.ascontiguousarray(image[r0:r1, c0:c1])
+    offset = np.array([[c0, r0, c0, r0, 0.0]])
+    return part, offset, cv2.integral(part)

@@ -84,7 +84,9 @@ class Detector(Protocol):
 
     A detector may also offer ``detect_in(image, region_px)`` (the cascade does): the same detection with
     the search restricted to a region. The pipeline then searches the right image only where the left box
-    can appear (``PipelineSettings.stereo_search``).
+    can appear (``PipelineSettings.stereo_search``). With ``detect_near(image, region_px, side_px)`` (the
+    cascade has it) and ``PipelineSettings.stereo_near``, R-Net / O-Net alone are tried there first, on
+    squares of the left box's size.
     """
 
     def detect(self, image_u8: NDArray[np.uint8]) -> Sequence[DetectionLike]: ...
@@ -107,6 +109,11 @@ class PipelineSettings:
     one_sided: bool = True  # "ours": a bead found in one image only is searched for in the other's band
     min_confidence: float = 0.1  # below this a section is reported as not measured ("low_confidence")
     stereo_search: bool = True  # right image: search only the left box's epipolar band (whole image if none)
+    # ... and first with R-Net / O-Net alone on squares of the left box's size at the stripe there (the
+    # detector's ``detect_near``; the band search on a miss). Off: about 2 ms less per pair and fewer
+    # misses on the accuracy bench, but other right boxes, and the per-glue errors then move either way
+    # by a few per cent (width MAE +3 % on blue glue, 300 sections)
+    stereo_near: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -203,8 +210,18 @@ def check_size(image: NDArray[np.uint8], calibration: StereoCalibration, name: s
 
 
 def _best(dets: Sequence[DetectionLike], min_score: float) -> DetectionLike | None:
+    """The highest-scoring detection; framed by O-Net's regressed box where the cascade reports one.
+
+    Why: a box drawn around the key points (the cascade's ``keypoint_box_margin_px``) is the better bead
+    box, but it is only as wide as the key points are right; the regressed box is an independent estimate
+    that reaches further, and the stripe ROI and the stereo search are sized from it.
+    """
     good = [d for d in dets if float(d.score) >= min_score]
-    return max(good, key=lambda d: float(d.score)) if good else None
+    if not good:
+        return None
+    best = max(good, key=lambda d: float(d.score))
+    regressed = getattr(best, "regressed_box_px", None)
+    return best if regressed is None else _Box(regressed, float(best.score), best.keypoints_px)
 
 
 def _roi(
@@ -423,19 +440,27 @@ class BeadMeasurer:
 
         The bead seen on the left can only be imaged in that band, so the narrowed search finds it at a
         fraction of the cost; searching the rest of the image only on a miss keeps every right detection
-        the whole-image search would have made for a pair whose left side was missed or wrong.
+        the whole-image search would have made for a pair whose left side was missed or wrong. With
+        ``stereo_near``, R-Net / O-Net on squares of the left box's size where the stripe crosses the band
+        (``detect_near``) come first, the band search only on their miss.
         """
         cfg = self.settings
         detect_in = getattr(self.detector, "detect_in", None)
-        if cfg.stereo_search and det_l is not None and detect_in is not None:
+        detect_near = getattr(self.detector, "detect_near", None) if cfg.stereo_near else None
+        if cfg.stereo_search and det_l is not None and (detect_in is not None or detect_near is not None):
             region = self._transfer_box(det_l.box_px, "left")
             if region is not None:
                 x1, y1, x2, y2 = det_l.box_px
                 side_px = max(x2 - x1, y2 - y1) + 1.0  # the cascade's squared box
-                window_px = (side_px / STEREO_WINDOW_RATIO, side_px * STEREO_WINDOW_RATIO)
-                found = _best(detect_in(right, region, window_px), cfg.min_score)
-                if found is not None:
-                    return found
+                if detect_near is not None:
+                    found = _best(detect_near(right, region, side_px), cfg.min_score)
+                    if found is not None:
+                        return found
+                if detect_in is not None:
+                    window_px = (side_px / STEREO_WINDOW_RATIO, side_px * STEREO_WINDOW_RATIO)
+                    found = _best(detect_in(right, region, window_px), cfg.min_score)
+                    if found is not None:
+                        return found
         return _best(self.detector.detect(right), cfg.min_score)
 
     def _stripe_flags(self, curve_l: StripeCurve, curve_r: StripeCurve) -> list[str]:

@@ -199,6 +199,22 @@ def derive_max_size_px(sides_px: list[float]) -> float | None:
     return float(50.0 * np.ceil(2.0 * max(sides_px) / 50.0)) if sides_px else None
 
 
+def derive_keypoint_box_margin_px(items: list[tuple[np.ndarray, Truth]]) -> float | None:
+    """How far the training beads' truth boxes reach beyond their five key points (px, median over sides).
+
+    The bead box is the stripe's extent around the key points, so the cascade can put its final box there
+    (``keypoint_box_margin_px`` in cascade.json): O-Net's landmarks place a flat bead's box better than its
+    box regression from a square crop does. None when no training bead has both.
+    """
+    reach = [
+        [kp[:, 0].min() - box[0], kp[:, 1].min() - box[1], box[2] - kp[:, 0].max(), box[3] - kp[:, 1].max()]
+        for _, truth in items
+        if truth.box_px is not None and truth.keypoints_px is not None
+        for box, kp in [(truth.box_px, truth.keypoints_px)]
+    ]
+    return round(float(np.median(reach)), 1) if reach else None
+
+
 def stage_samples(
     stage: str,
     items: list[tuple[np.ndarray, Truth]],
@@ -346,6 +362,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             "stripe_band": True,  # bead models: P-Net only where a window can touch the laser stripe
             "band_margin": 0.0,  # only windows touching the stripe span (no detection lost, 500 pairs)
             "max_size_px": derive_max_size_px(bead_sides_px),
+            "keypoint_box_margin_px": derive_keypoint_box_margin_px(items),
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

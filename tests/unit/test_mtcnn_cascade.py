@@ -239,3 +239,29 @@ def test_max_size_skips_the_levels_whose_window_is_larger(
     assert len(boxes) > 0
     with pytest.raises(InputError):
         Cascade(constant_mono, min_size_px=24, max_size_px=20)
+
+
+def test_keypoint_boxes_frame_the_landmarks_with_the_margin_and_merge_duplicates(
+    constant_mono: Path, tmp_path: Path
+) -> None:
+    image = np.full((60, 80), 90, np.uint8)
+    plain = Cascade(constant_mono, min_size_px=24).detect(image)
+    assert len(plain) > 1  # constant nets: many final boxes, each with its own landmarks
+    boxed = Cascade(constant_mono, min_size_px=24, keypoint_box_margin_px=3.0).detect(image)
+    assert 1 <= len(boxed) < len(plain)
+    for det in boxed:
+        kp = det.keypoints_px
+        assert kp is not None
+        np.testing.assert_allclose(det.box_px, [*(kp.min(axis=0) - 3.0), *(kp.max(axis=0) + 3.0)], atol=1e-9)
+    boxes = np.array([d.box_px for d in boxed]) + 1.0
+    for i in range(len(boxes)):
+        for j in range(i + 1, len(boxes)):  # no two left that overlap by more than 30 % of the smaller
+            assert nms(boxes[[i, j]], np.array([1.0, 0.5]), mtcnn.KEYPOINT_BOX_NMS, "Min").tolist() == [0, 1]
+    # the setting comes from cascade.json; absent means O-Net's own boxes (MTCNN as published)
+    for name in ("pnet.onnx", "rnet.onnx", "onet.onnx"):
+        (tmp_path / name).write_bytes((constant_mono / name).read_bytes())
+    (tmp_path / "cascade.json").write_text(json.dumps({"min_size_px": 24, "keypoint_box_margin_px": 3.0}))
+    assert Cascade(tmp_path).keypoint_box_margin_px == 3.0
+    assert Cascade(constant_mono).keypoint_box_margin_px is None
+    with pytest.raises(InputError, match="keypoint_box_margin_px"):
+        Cascade(constant_mono, keypoint_box_margin_px=-1.0)

@@ -116,3 +116,42 @@ def test_rnet_channels_are_padded_to_the_blocked_layout_with_the_same_bits() -> 
     batch = np.random.default_rng(11).standard_normal((33, 1, 24, 24)).astype(np.float32)
     for a, b in zip(plain.run(batch), fast.run(batch), strict=False):
         np.testing.assert_array_equal(a, b)
+
+
+def test_keypoint_boxes_change_the_detected_box_but_not_the_measurement(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """The pipeline frames its stripe search with O-Net's regressed box either way, so switching the bead
+    box to the key points (better recall at IoU 0.5) leaves every measured figure as it was."""
+    from station.measure.pipeline import BeadMeasurer
+
+    plain_dir = tmp_path_factory.mktemp("plain")
+    framed_dir = tmp_path_factory.mktemp("framed")
+    settings = json.loads((default_model_dir() / "cascade.json").read_text())
+    for folder, margin in ((plain_dir, None), (framed_dir, 4.0)):
+        for name in ("pnet.onnx", "rnet.onnx", "onet.onnx"):
+            (folder / name).write_bytes((default_model_dir() / name).read_bytes())
+        doc = {k: v for k, v in settings.items() if k != "keypoint_box_margin_px"}
+        if margin is not None:
+            doc["keypoint_box_margin_px"] = margin
+        (folder / "cascade.json").write_text(json.dumps(doc))
+    plain, framed = Cascade(plain_dir), Cascade(framed_dir)
+    assert plain.keypoint_box_margin_px is None and framed.keypoint_box_margin_px == 4.0
+    measured = 0
+    for seed in (11, 12, 13, 14):
+        pair = render_random_section(seed, bead_present=True)
+        dets = framed.detect(pair.left)
+        for det in dets:
+            assert det.keypoints_px is not None and det.regressed_box_px is not None
+            hull = [*(det.keypoints_px.min(axis=0) - 4.0), *(det.keypoints_px.max(axis=0) + 4.0)]
+            np.testing.assert_allclose(det.box_px, hull, atol=1e-9)
+        if dets:
+            assert dets[0].regressed_box_px == plain.detect(pair.left)[0].box_px
+        a = BeadMeasurer(pair.stereo, plain).measure(pair.left, pair.right)
+        b = BeadMeasurer(pair.stereo, framed).measure(pair.left, pair.right)
+        assert a.detected == b.detected and a.flags == b.flags
+        if a.detected:
+            measured += 1
+            assert a.width_mm == pytest.approx(b.width_mm, abs=1e-9)
+            assert a.height_mm == pytest.approx(b.height_mm, abs=1e-9)
+    assert measured >= 2

@@ -92,6 +92,7 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
     assert cascade.max_size_px is not None and cascade.max_size_px % 50 == 0
     assert 2 * widest_px <= cascade.max_size_px < 2 * widest_px + 50
     assert cascade.stripe_band and cascade.band_margin == 0.0
+    assert cascade.keypoint_box_margin_px is not None and cascade.keypoint_box_margin_px >= 0.0
     assert isinstance(cascade.detect(fake_render(99).left), list)
     # rendered images are cached in the work folder, never in the model folder
     assert len(list((config.work_dir / "images").glob("*_left.png"))) == 4
@@ -119,3 +120,18 @@ def test_train_verb_registers_without_importing_torch() -> None:
         check=True,
     ).stdout
     assert "--out" in out and "--patches" in out
+
+
+def test_the_keypoint_box_margin_is_how_far_the_truth_boxes_reach_beyond_the_key_points() -> None:
+    from station.train.pipeline import derive_keypoint_box_margin_px
+    from station.train.samples import Truth
+
+    rng = np.random.default_rng(0)
+    items = []
+    for _ in range(5):
+        kp = rng.uniform(100, 300, (5, 2))
+        box = np.concatenate([kp.min(axis=0) - 4.0, kp.max(axis=0) + 4.0])
+        items.append((np.zeros((2, 2), np.uint8), Truth(box, kp)))
+    items.append((np.zeros((2, 2), np.uint8), Truth(None, None)))  # a gap image counts for nothing
+    assert derive_keypoint_box_margin_px(items) == 4.0
+    assert derive_keypoint_box_margin_px(items[-1:]) is None
