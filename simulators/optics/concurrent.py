@@ -105,14 +105,17 @@ def shared_worker() -> Executor:
 
 
 def prepare_scene(world: World) -> None:
-    """Build the scene's cached assets now (substrate textures, the parts' kernel tables, board
-    textures), so that the first trigger of a camera server does not pay for them: they belong to the
-    scene, like loading it, not to an image. Changes no result (the caches hold deterministic values)."""
+    """Build the scene's cached assets now (substrate textures, the parts' kernel tables and glue height
+    bounds, board textures), so that the first trigger of a camera server does not pay for them: they
+    belong to the scene, like loading it, not to an image. Changes no result (the caches hold
+    deterministic values)."""
     for part in world.parts:
         sub = part.substrate
         wrap_padded_texture(substrate_texture(sub.texture_seed, sub.texture_contrast, sub.brushed))
         if height_field_backend() == "numba":
-            packed_height_field(part)
+            from simulators.optics.kernels import glue_height_bound
+
+            glue_height_bound(packed_height_field(part))
     for board in world.boards:
         prefiltered_board_texture(board)
 

@@ -28,6 +28,34 @@ def as_f32(a: object) -> F32:
     return out
 
 
+def row_norm(a: FloatArray) -> FloatArray:
+    """``np.linalg.norm(a, axis=1)`` of an N x 2 or N x 3 float64 array, column by column.
+
+    numpy squares the entries and sums each row left to right, ``(x*x + y*y) + z*z`` (the tests check it
+    on every layout), so these are the same numbers at about a fifth of the cost: its reduction over a
+    short row axis is slow. Other shapes and dtypes go to numpy.
+    """
+    if a.ndim != 2 or a.dtype != np.float64 or a.shape[1] not in (2, 3):
+        out: FloatArray = np.linalg.norm(a, axis=1)
+        return out
+    acc = a[:, 0] * a[:, 0]
+    acc += a[:, 1] * a[:, 1]
+    if a.shape[1] == 3:
+        acc += a[:, 2] * a[:, 2]
+    return np.sqrt(acc, out=acc)
+
+
+def row_dot(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``np.sum(a * b, axis=1)`` of two N x 3 float64 arrays, summed left to right as numpy sums them."""
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or a.dtype != np.float64 or b.dtype != np.float64:
+        out: FloatArray = np.sum(a * b, axis=1)
+        return out
+    acc = a[:, 0] * b[:, 0]
+    acc += a[:, 1] * b[:, 1]
+    acc += a[:, 2] * b[:, 2]
+    return acc
+
+
 SIGMA_LEVELS_PX = np.array([0.6, 0.85, 1.2, 1.7, 2.4, 3.4, 4.8, 6.8, 9.6, 13.6])
 TEXTURE_TEXELS = 512
 TEXTURE_MM_PER_TEXEL = 0.12
@@ -261,13 +289,14 @@ def splat_box(
     box image and where it sits (None: nothing lit). The image is exactly 0 outside the box, so callers can
     skip full-frame passes over it."""
     h, w = shape
-    ok = np.isfinite(px).all(axis=1) & (energy > 0) & np.isfinite(sigma_px)
+    # per column: the same flags as ``np.isfinite(px).all(axis=1)``, without its slow row reduction
+    ok = np.isfinite(px[:, 0]) & np.isfinite(px[:, 1]) & (energy > 0) & np.isfinite(sigma_px)
     if not np.any(ok):
         return np.zeros((0, 0), np.float32), None
     px, energy, sigma_px = px[ok], energy[ok], sigma_px[ok]
     # bilinear splat adds about 1/6 px^2 of variance; take it out of the blur
     target = np.sqrt(np.maximum(sigma_px**2 - 1.0 / 6.0, SIGMA_LEVELS_PX[0] ** 2))
-    level = np.abs(np.log(target)[:, None] - np.log(SIGMA_LEVELS_PX)[None, :]).argmin(axis=1)
+    level = _nearest_level(np.log(target))
     # the spots of each level in their original order (a stable sort), and the level's box
     order = np.argsort(level, kind="stable")
     counts = np.bincount(level, minlength=len(SIGMA_LEVELS_PX))
@@ -278,11 +307,11 @@ def splat_box(
         pad = int(np.ceil(4 * s)) + 2
         idx = order[ends[li] - counts[li] : ends[li]]
         p = px[idx]
-        lo, hi = p.min(axis=0), p.max(axis=0)
-        x0 = max(int(np.floor(lo[0])) - pad, 0)
-        y0 = max(int(np.floor(lo[1])) - pad, 0)
-        x1 = min(int(np.ceil(hi[0])) + pad, w - 1)
-        y1 = min(int(np.ceil(hi[1])) + pad, h - 1)
+        # column by column: the values of ``p.min(axis=0)`` / ``p.max(axis=0)`` (about 10x faster)
+        x0 = max(int(np.floor(p[:, 0].min())) - pad, 0)
+        y0 = max(int(np.floor(p[:, 1].min())) - pad, 0)
+        x1 = min(int(np.ceil(p[:, 0].max())) + pad, w - 1)
+        y1 = min(int(np.ceil(p[:, 1].max())) + pad, h - 1)
         if x1 >= x0 and y1 >= y0:
             groups.append((s, p, energy[idx], (x0, y0, x1, y1)))
     if not groups:
@@ -309,6 +338,20 @@ def splat_box(
             layer = layer[:bh, :bw] * np.float32(1.0 / (k * k))
         out[y0 - by0 : y1 + 1 - by0, x0 - bx0 : x1 + 1 - bx0] += layer
     return out, (slice(by0, by1 + 1), slice(bx0, bx1 + 1))
+
+
+_LOG_LEVELS = np.log(SIGMA_LEVELS_PX)
+
+
+def _nearest_level(log_sigma: FloatArray) -> NDArray[np.int64]:
+    """The sigma level nearest in log space per spot: ``np.abs(log_sigma[:, None] - log(levels)).argmin(1)``
+    (the compiled loop when numba is installed: the same differences and the first minimum)."""
+    if _SENSOR_BACKEND.get() != "numpy":
+        from simulators.optics.kernels import nearest_level
+
+        return nearest_level(np.ascontiguousarray(log_sigma, np.float64), _LOG_LEVELS)
+    out: NDArray[np.int64] = np.abs(log_sigma[:, None] - _LOG_LEVELS[None, :]).argmin(axis=1)
+    return out
 
 
 def _bilinear_layer(p: FloatArray, e: FloatArray, x0: int, y0: int, k: int, bwl: int, bhl: int) -> F32:

@@ -375,6 +375,54 @@ def _gap(
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _surface_at(
+    bead: FloatArray,
+    var: FloatArray,
+    defects: FloatArray,
+    blobs: FloatArray,
+    x: float,
+    y: float,
+    s: float,
+    d: float,
+) -> float:
+    """``_surface_point`` at (x, y) whose closest seam point (s, d) is already known: the same steps."""
+    thick = 0.0
+    if abs(d) < bead[8]:
+        w, h, off = _profile(bead, var, defects, s)
+        thick = _thickness_edge(bead, w, h, off, d)[0]
+    for b in range(blobs.shape[0]):
+        ex = x - blobs[b, 0]
+        ey = y - blobs[b, 1]
+        r2 = (ex**2 + ey**2) / blobs[b, 2] ** 2
+        tb = blobs[b, 3] * (1.0 - r2) if r2 < 1.0 else 0.0
+        thick = max(thick, tb)
+    return _substrate_z(bead, x, y) + thick
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _thick_bound(bound: FloatArray, s: float) -> float:
+    """Upper bound of the glue thickness anywhere at seam arclength ``s`` (``glue_height_bound``)."""
+    k = math.floor((s - bound[0]) * bound[1])
+    if not 0 <= k < bound[2]:
+        return bound[3]
+    return bound[4 + int(k)]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _glue_cap(bound: FloatArray, blobs: FloatArray, s: float, x: float, y: float) -> float:
+    """Upper bound of the glue thickness at (x, y) whose closest seam point is at ``s``: the bead's
+    (``glue_height_bound``) or the blobs' there (their thickness as ``_surface_at`` computes it, widened)."""
+    cap = _thick_bound(bound, s)
+    for b in range(blobs.shape[0]):
+        ex = x - blobs[b, 0]
+        ey = y - blobs[b, 1]
+        r2 = (ex**2 + ey**2) / blobs[b, 2] ** 2
+        if r2 < 1.0:
+            cap = max(cap, blobs[b, 3] * (1.0 - r2) + 1e-9)
+    return cap
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _march_hits(
     o: FloatArray,
     d: FloatArray,
@@ -392,9 +440,14 @@ def _march_hits(
     defects: FloatArray,
     blobs: FloatArray,
     hmax: float,
+    bound: FloatArray,
 ) -> FloatArray:
     """``scene.hit_part``'s march, bisection and regula falsi, ray by ray, with the same formulas and the
-    same per-batch choice (fewer than ``small_batch`` bracketed rays: 4 sections per pass, else 2)."""
+    same per-batch choice (fewer than ``small_batch`` bracketed rays: 4 sections per pass, else 2).
+
+    March points provably above the glue (``bound``, ``_glue_cap``) are not evaluated: their gap is > 0
+    either way, and a bracket end left unevaluated (nan) is evaluated at the same t before the regula
+    falsi uses it, so the hits are the same."""
     n = o.shape[0]
     steps = frac.shape[0]
     lo = np.empty(n)
@@ -412,8 +465,14 @@ def _march_hits(
             px = o[i, 0] + t * d[i, 0]
             py = o[i, 1] + t * d[i, 1]
             pz = o[i, 2] + t * d[i, 2]
-            if pz - _substrate_z(bead, px, py) <= hmax and margin[i] - (t_sub[i] - t) * speed_xy[i] < 0.05:
-                g = pz - _surface_point(seg, bead, var, defects, blobs, px, py)
+            z_rel = pz - _substrate_z(bead, px, py)
+            if z_rel <= hmax and margin[i] - (t_sub[i] - t) * speed_xy[i] < 0.05:
+                if bead[0] != 0.0:
+                    s, lateral = _closest(seg, px, py)
+                    if z_rel <= _glue_cap(bound, blobs, s, px, py):  # else provably above: g > 0
+                        g = pz - _surface_at(bead, var, defects, blobs, px, py, s, lateral)
+                else:
+                    g = pz - _surface_point(seg, bead, var, defects, blobs, px, py)
                 below = below or g <= 0.0
             if below:
                 hi[i] = t
@@ -501,8 +560,10 @@ def _shadow_blocked(
     defects: FloatArray,
     blobs: FloatArray,
     hmax: float,
+    bound: FloatArray,
 ) -> NDArray[np.bool_]:
-    """``scene.occluded``'s march through the glue layer: True where a point of a ray is inside the glue."""
+    """``scene.occluded``'s march through the glue layer: True where a point of a ray is inside the glue
+    (points provably above the glue, ``_glue_cap``, are not evaluated: they are not inside)."""
     n = o.shape[0]
     out = np.zeros(n, dtype=np.bool_)
     for i in range(n):
@@ -513,10 +574,103 @@ def _shadow_blocked(
             px = o[i, 0] + t * d[i, 0]
             py = o[i, 1] + t * d[i, 1]
             pz = o[i, 2] + t * d[i, 2]
-            low = pz - _substrate_z(bead, px, py) <= hmax
-            if low and pz - _surface_point(seg, bead, var, defects, blobs, px, py) < -1e-6:
-                out[i] = True
-                break
+            z_rel = pz - _substrate_z(bead, px, py)
+            if z_rel <= hmax:
+                if bead[0] != 0.0:
+                    s, lateral = _closest(seg, px, py)
+                    if z_rel > _glue_cap(bound, blobs, s, px, py):
+                        continue  # provably above the glue: not inside
+                    surface = _surface_at(bead, var, defects, blobs, px, py, s, lateral)
+                else:
+                    surface = _surface_point(seg, bead, var, defects, blobs, px, py)
+                if pz - surface < -1e-6:
+                    out[i] = True
+                    break
+    return out
+
+
+# ------------------------------------------------------------------------------ glue height bound
+# The marches evaluate the surface at many points well above the glue (most of a shadow ray's steps): a
+# point is provably above the glue when its height over the substrate exceeds a bound of the glue
+# thickness at its seam arclength, which costs a closest-point search instead of the bead profile (its sine
+# terms). The bound per arclength bin: the height times the variation's largest factor over the bin (each
+# sine bounded over its argument's interval), times the end tapers' largest value over the bin, times every
+# neck or blob defect reaching the bin at full strength, times each gap's largest keep over the bin, times
+# the cross-section's largest value, widened by far more than the rounding of the profile's arithmetic.
+# Blobs: ``_glue_cap``; arclengths beyond the bins: no bound (every point is evaluated).
+
+BOUND_STEP_MM = 0.1
+_BOUNDS: dict[int, tuple[FloatArray, FloatArray]] = {}
+
+
+def _sine_range(lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Lower and upper bounds of sin over each interval [lo, hi] (widened for rounding)."""
+    widen = 1e-9 + 1e-12 * np.maximum(np.abs(lo), np.abs(hi))
+    lo, hi = lo - widen, hi + widen
+
+    def reaches(phase: float) -> NDArray[np.bool_]:  # some phase + 2 pi k in [lo, hi]
+        k = np.ceil((lo - phase) / TWO_PI)
+        out: NDArray[np.bool_] = phase + TWO_PI * k <= hi
+        return out
+
+    s_lo, s_hi = np.sin(lo), np.sin(hi)
+    top = np.where(reaches(0.5 * math.pi), 1.0, np.minimum(np.maximum(s_lo, s_hi) + 1e-12, 1.0))
+    bottom = np.where(reaches(-0.5 * math.pi), -1.0, np.maximum(np.minimum(s_lo, s_hi) - 1e-12, -1.0))
+    return bottom, top
+
+
+def glue_height_bound(tables: Tables, step_mm: float = BOUND_STEP_MM) -> FloatArray:
+    """[s0, 1 / step, bins, bound off the bins, bound per bin...]: an upper bound of the bead's thickness
+    at every point whose closest seam point lies in the bin (cached per packed part)."""
+    _, bead, var, defects, _ = tables
+    hit = _BOUNDS.get(id(bead))
+    if hit is not None and hit[0] is bead:
+        return hit[1]
+    if bead[0] == 0.0:
+        out = np.array([0.0, 1.0, 0.0, np.inf])  # no bead (the marches then evaluate every point)
+    else:
+        n = math.ceil((bead[7] + 2.0 * step_mm) / step_mm) + 1
+        a = -step_mm + step_mm * np.arange(n)
+        b = a + step_mm
+        v_lo, v_hi = np.zeros(n), np.zeros(n)
+        for rate, phase, _, amp_h in var:
+            u1, u2 = rate * a + phase, rate * b + phase
+            sin_lo, sin_hi = _sine_range(np.minimum(u1, u2), np.maximum(u1, u2))
+            v_lo += np.minimum(amp_h * sin_lo, amp_h * sin_hi)
+            v_hi += np.maximum(amp_h * sin_lo, amp_h * sin_hi)
+        height = np.abs(bead[4]) * np.maximum(np.abs(1.0 + v_lo), np.abs(1.0 + v_hi))
+        # the tapered ends: (1 - cos) windows rising over the first and falling over the last ``taper`` mm
+        # of the seam; each is monotonic, so its bin maximum is at the bin's inner edge
+        taper, length = bead[6], bead[7]
+        if taper > 0.0:
+            rise = np.clip((b + 1e-6) / taper, 0.0, 1.0)
+            fall = np.clip((length - a + 1e-6) / taper, 0.0, 1.0)
+            ends = 0.5 * (1.0 - np.cos(np.pi * rise)) * 0.5 * (1.0 - np.cos(np.pi * fall))
+            height *= np.minimum(ends * (1.0 + 1e-9) + 1e-12, 1.0)
+        for kind, ds, dl, mag in defects:
+            if kind in (1.0, 2.0):  # a neck or a blob scales the height by (1 -+ mag x bump)
+                reach = dl / 2 + 1.5
+                height *= np.where((b >= ds - reach - 1e-6) & (a <= ds + reach + 1e-6), 1.0 + abs(mag), 1.0)
+            elif kind == 0.0:  # a gap: by 1 - its window, whose least value over the bin is at its edges
+                rise = np.clip((a - 1e-6 - (ds - dl / 2)) / 1.5, 0.0, 1.0)
+                fall = np.clip((ds + dl / 2 - (b + 1e-6)) / 1.5, 0.0, 1.0)
+                window = 0.5 * (1.0 - np.cos(np.pi * rise)) * 0.5 * (1.0 - np.cos(np.pi * fall))
+                height *= np.minimum((1.0 - window) * (1.0 + 1e-9) + 1e-12, 1.0)
+        family, param, peak = bead[1], bead[2], bead[9]
+        shape_max = 1.0 + 1e-3  # profile_shape <= 1 (the contact-angle arc up to its rounding)
+        if family == 4.0 and abs(param) >= 1e-9:
+            # (1 - x^2)(1 + k x) / peak on a grid of step dx, plus its slope bound (2 + 3 |k|) x dx / 2
+            xs = np.linspace(-1.0, 1.0, 20001)
+            top = float(np.max((1.0 - xs * xs) * (1.0 + param * xs))) + (2.0 + 3.0 * abs(param)) * 0.5e-4
+            shape_max = top / peak * (1.0 + 1e-9) if peak > 0.0 else np.inf
+        per_bin = height * shape_max * (1.0 + 1e-6) + 1e-9
+        # a point's bin from its arclength may be one off at a bin edge (rounding): take the neighbours too
+        padded = np.concatenate([per_bin[:1], per_bin, per_bin[-1:]])
+        per_bin = np.maximum(np.maximum(padded[:-2], padded[1:-1]), padded[2:])
+        out = np.concatenate([[-step_mm, 1.0 / step_mm, float(n), np.inf], per_bin])
+    if len(_BOUNDS) >= 64:
+        _BOUNDS.clear()
+    _BOUNDS[id(bead)] = (bead, out)
     return out
 
 
@@ -549,7 +703,10 @@ def march_hits(
     hmax: float,
 ) -> FloatArray:
     """First-hit t per ray of ``scene.hit_part``'s bracket [t_top, t_sub] (see ``_march_hits``)."""
-    return _MARCH_HITS(o, d, t_top, t_sub, margin, speed_xy, frac, iters, precise, small_batch, *tables, hmax)
+    bound = glue_height_bound(tables)
+    return _MARCH_HITS(
+        o, d, t_top, t_sub, margin, speed_xy, frac, iters, precise, small_batch, *tables, hmax, bound
+    )
 
 
 def shadow_blocked(
@@ -563,7 +720,7 @@ def shadow_blocked(
     hmax: float,
 ) -> NDArray[np.bool_]:
     """Per shadow ray: whether it passes through glue before ``t_exit`` (see ``_shadow_blocked``)."""
-    return _SHADOW_BLOCKED(o, d, t_exit, margin, speed_xy, frac, *tables, hmax)
+    return _SHADOW_BLOCKED(o, d, t_exit, margin, speed_xy, frac, *tables, hmax, glue_height_bound(tables))
 
 
 # --------------------------------------------------------------------------------- sensor noise and DN
@@ -908,3 +1065,96 @@ def warm_up() -> None:
     wrap_texel_maps(np.zeros((1, 1, 4), np.float32), 512)
     glue_parallax(x, x, (x, x, x), tables, 0.05)
     glue_slopes(x, x, x, tables, 0.05, 1e-3)
+    warm_up_bands()
+
+
+# ------------------------------------------------------------------------------ textured ambient band
+# ``render._textured_in_bands`` per band of the half-resolution image: the remapped grid channels (value,
+# texel u, texel v, light field) -> wrapped texel maps, the field, then value x texture. The same float32
+# operations as its numpy steps (``_wrap_texel_maps``' formula; ``(tex - 1) + 1`` and the product), in two
+# passes that read the remapped band once each and keep the GIL free in between.
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _texel_band(
+    res: NDArray[np.float32], inv_n: np.float32, n: np.float32, field: NDArray[np.float32]
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Wrapped maps of channels 1 and 2 (``_wrap_texel_maps``); channel 3 is copied into ``field``."""
+    rows, cols = res.shape[0], res.shape[1]
+    mu = np.empty((rows, cols), np.float32)
+    mv = np.empty((rows, cols), np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            fu = res[r, c, 1]
+            fv = res[r, c, 2]
+            mu[r, c] = fu - np.floor(fu * inv_n) * n
+            mv[r, c] = fv - np.floor(fv * inv_n) * n
+            field[r, c] = res[r, c, 3]
+    return mu, mv
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _shade_band(res: NDArray[np.float32], tex: NDArray[np.float32], out: NDArray[np.float32]) -> None:
+    """``out = res[..., 0] * ((tex - 1) + 1)`` in float32 (the value times the texture, as its numpy
+    steps round it)."""
+    one = np.float32(1.0)
+    for r in range(res.shape[0]):
+        for c in range(res.shape[1]):
+            out[r, c] = res[r, c, 0] * ((tex[r, c] - one) + one)
+
+
+_TEXEL_BAND = cast(Callable[..., tuple[NDArray[np.float32], NDArray[np.float32]]], _texel_band)
+_SHADE_BAND = cast(Callable[..., None], _shade_band)
+
+
+def texel_band(
+    res: NDArray[np.float32], n_tex: int, field: NDArray[np.float32]
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """(mu, mv) of a remapped band (rows x cols x 4 float32, C-contiguous); its channel 3 goes
+    into ``field`` (rows x cols float32, C-contiguous)."""
+    return _TEXEL_BAND(res, np.float32(1.0 / n_tex), np.float32(n_tex), field)
+
+
+def shade_band(res: NDArray[np.float32], tex: NDArray[np.float32], out: NDArray[np.float32]) -> None:
+    """Channel 0 of ``res`` times the remapped texture ``tex`` into ``out`` (see ``_shade_band``)."""
+    _SHADE_BAND(res, tex, out)
+
+
+def warm_up_bands() -> None:
+    """Compile (or load) the band kernels now (``warm_up`` calls this)."""
+    res = np.zeros((1, 1, 4), np.float32)
+    one = np.zeros((1, 1), np.float32)
+    texel_band(res, 512, one)
+    shade_band(res, one, one)
+    nearest_level(np.zeros(1), np.zeros(2))
+
+
+# ------------------------------------------------------------------------------------ splat levels
+# ``imaging.splat_box`` puts each spot on the sigma level nearest in log space:
+# ``np.abs(log_sigma[:, None] - log_levels[None, :]).argmin(axis=1)`` (the first of equal distances);
+# this is the same subtraction, absolute value and first minimum per spot, without the N x levels array.
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _nearest_level(log_sigma: FloatArray, log_levels: FloatArray) -> NDArray[np.int64]:
+    n = log_sigma.shape[0]
+    out = np.empty(n, np.int64)
+    for i in range(n):
+        best = abs(log_sigma[i] - log_levels[0])
+        k_best = 0
+        for k in range(1, log_levels.shape[0]):
+            dist = abs(log_sigma[i] - log_levels[k])
+            if dist < best or (math.isnan(dist) and not math.isnan(best)):
+                best = dist
+                k_best = k
+        out[i] = k_best
+    return out
+
+
+_NEAREST_LEVEL = cast(Callable[..., NDArray[np.int64]], _nearest_level)
+
+
+def nearest_level(log_sigma: FloatArray, log_levels: FloatArray) -> NDArray[np.int64]:
+    """Index of the nearest of ``log_levels`` per ``log_sigma`` (1-D contiguous float64; the first of
+    ties, and the first nan, as ``argmin`` picks)."""
+    return _NEAREST_LEVEL(log_sigma, log_levels)

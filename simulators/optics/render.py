@@ -31,6 +31,8 @@ from simulators.optics.imaging import (
     pixel_gain,
     ray_bounds,
     roi_in_box,
+    row_dot,
+    row_norm,
     sample_texture,
     sensor_to_dn,
     speckle,
@@ -240,7 +242,7 @@ def _light_samples(
     surf = _surface_info(world, cam2base, pts, obj, effects)
     flux = (dth * power)[ok]
     ldirs = stripe.laser_dirs_cam[ok]
-    dist_l = np.linalg.norm(pts - stripe.laser_origin_cam[None, :], axis=1)
+    dist_l = row_norm(pts - stripe.laser_origin_cam[None, :])
     sec_pts = np.zeros((0, 3))
     sec_obj = np.zeros(0, np.int64)
     sec_surf = None
@@ -251,7 +253,7 @@ def _light_samples(
         if len(src):
             nrm = surf.normals[src]
             ldir = ldirs[src]
-            mirror = ldir - 2.0 * np.sum(ldir * nrm, axis=1, keepdims=True) * nrm
+            mirror = ldir - 2.0 * row_dot(ldir, nrm)[:, None] * nrm
             origin = pts[src] + 1e-3 * nrm
             hits = cast(world, cam2base, origin, mirror)
             good = np.isfinite(hits.t) & (hits.t > 0.05) & (hits.t < 80.0)
@@ -314,31 +316,30 @@ def _stripe_electrons(
     spots_sigma: list[FloatArray] = []
 
     def visible(
-        pts_cam: FloatArray, px: FloatArray, normals: FloatArray
-    ) -> tuple[NDArray[np.bool_], FloatArray, FloatArray]:
-        p_this = transform_points(cam2this, pts_cam)
+        pts_cam: FloatArray, p_this: FloatArray, px: FloatArray, normals: FloatArray
+    ) -> tuple[NDArray[np.bool_], FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Visibility, cos of the view angle, distance, normals and unit view vectors in this camera
+        (``p_this``: the points in this camera's frame; the caller reuses the last two)."""
         n_this = normals @ rot.T
-        r = np.linalg.norm(p_this, axis=1)
+        r = row_norm(p_this)
         v = -p_this / r[:, None]
-        cos_v = np.sum(n_this * v, axis=1)
+        cos_v = row_dot(n_this, v)
         vis = (p_this[:, 2] > 1.0) & (cos_v > 0) & cam.contains(np.nan_to_num(px, nan=-1e9), -8.0)
         if effects.occlusion and np.any(vis):
             idx = np.flatnonzero(vis)
             vis[idx] = ~occluded(world, cam2base, pts_cam[idx], eye)
-        return vis, cos_v, r
+        return vis, cos_v, r, n_this, v
 
     pts = light.pts
     if len(pts):
         p_this = transform_points(cam2this, pts)
         px = cam.project(p_this)
-        vis, cos_v, r = visible(pts, px, light.surf.normals)
+        vis, cos_v, r, n_this, v = visible(pts, p_this, px, light.surf.normals)
         s = light.surf
-        n_this = s.normals @ rot.T
         l_this = light.laser_dirs @ rot.T
-        v = -p_this / r[:, None]
         hvec = v - l_this
-        hvec /= np.linalg.norm(hvec, axis=1, keepdims=True)
-        ndoth = np.clip(np.sum(n_this * hvec, axis=1), 0.0, 1.0)
+        hvec /= row_norm(hvec)[:, None]
+        ndoth = np.clip(row_dot(n_this, hvec), 0.0, 1.0)
         spec_term = (
             s.ks * (s.shininess + 2) / (2 * np.pi) * ndoth**s.shininess if effects.specular_glints else 0.0
         )
@@ -353,13 +354,13 @@ def _stripe_electrons(
         )
         plane_n = rig.laser2cam[:3, 1]
         tau = np.cross(s.normals, plane_n[None, :])
-        tau /= np.maximum(np.linalg.norm(tau, axis=1, keepdims=True), 1e-12)
+        tau /= np.maximum(row_norm(tau), 1e-12)[:, None]
         cross_dir = np.cross(s.normals, tau)
         denom = cross_dir @ plane_n
         cross_dir = cross_dir / np.where(np.abs(denom) < 0.05, np.sign(denom + 1e-12) * 0.05, denom)[:, None]
         eps = 0.01
         px2 = cam.project(transform_points(cam2this, pts + eps * cross_dir))
-        sheet_px = np.linalg.norm(px2 - px, axis=1) / eps * waist / 2.0
+        sheet_px = row_norm(px2 - px) / eps * waist / 2.0
         sig2: FloatArray = spec.psf_sigma_px**2 + (sheet_px**2 if effects.gaussian_stripe else 0.0 * sheet_px)
         if effects.defocus:
             sig2 = sig2 + _defocus_sigma_px(rig, side, p_this[:, 2]) ** 2
@@ -382,10 +383,11 @@ def _stripe_electrons(
                 spots_sigma.append(isig)
     if light.sec_surf is not None and len(light.sec_pts):
         sp = light.sec_pts
-        spx = cam.project(transform_points(cam2this, sp))
-        svis, scos, sr = visible(sp, spx, light.sec_surf.normals)
+        sp_this = transform_points(cam2this, sp)
+        spx = cam.project(sp_this)
+        svis, scos, sr, _, _ = visible(sp, sp_this, spx, light.sec_surf.normals)
         e_sec = g * light.sec_flux * light.sec_surf.albedo / np.pi * scos * (r0 / sr) ** 2
-        mm_to_px = spec.focal_px / np.maximum(transform_points(cam2this, sp)[:, 2], 1.0)
+        mm_to_px = spec.focal_px / np.maximum(sp_this[:, 2], 1.0)
         ssig = np.sqrt(spec.psf_sigma_px**2 + (light.sec_spread_mm * mm_to_px) ** 2)
         spots_px.append(spx[svis])
         spots_e.append(e_sec[svis])
@@ -521,7 +523,7 @@ def _glue_layer(
                 NORMAL_STEP_MM,
             )
             n = np.stack([gx, gy, np.ones_like(gx)], axis=-1)
-            n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+            n = n / row_norm(n)[:, None]
             shade = 0.45 + 0.55 * np.clip(n @ light_dir_part, 0.0, 1.0)
             cover[idx] = c[on]
             value[idx] = glue_albedo * shade
@@ -659,9 +661,17 @@ def _textured_in_bands(
     hh, hw = mx.shape
     amb = np.empty((hh, hw), np.float32)
     field_half = np.empty((hh, hw), np.float32)
+    compiled = height_field_backend() == "numba"
+    if compiled:
+        from simulators.optics.kernels import shade_band, texel_band
     for r0 in range(0, hh, TEXTURE_BAND_ROWS):
         rows = slice(r0, min(r0 + TEXTURE_BAND_ROWS, hh))
         res = as_f32(cv2.remap(stack, mx[rows], my[rows], cv2.INTER_LINEAR))
+        if compiled:
+            # the steps below in two compiled passes over the band (``kernels.texel_band``/``shade_band``)
+            mu, mv = texel_band(res, n_tex, field_half[rows])
+            shade_band(res, _remap_wrapped(tex, mu, mv), amb[rows])
+            continue
         band = amb[rows]
         band[...] = res[..., 0]
         maps = _wrapped_texel_maps(res, n_tex)
@@ -755,11 +765,11 @@ def _ambient_electrons(
         gx = (hgt(q[:, 0] + eps, q[:, 1]) - hgt(q[:, 0] - eps, q[:, 1])) / (2 * eps)
         gy = (hgt(q[:, 0], q[:, 1] + eps) - hgt(q[:, 0], q[:, 1] - eps)) / (2 * eps)
         nn = np.column_stack([-gx, -gy, np.ones_like(gx)])
-        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+        nn /= row_norm(nn)[:, None]
         light_part = part.part2base[:3, :3].T @ light_base
         view_part = -(rays[sel] @ this2part[:3, :3].T)
         shade = 0.45 + 0.55 * np.clip(nn @ light_part, 0.0, 1.0)
-        glossy = sub.gloss * np.clip(np.sum(nn * view_part, axis=1), 0.0, 1.0) ** 8
+        glossy = sub.gloss * np.clip(row_dot(nn, view_part), 0.0, 1.0) ** 8
         value[sel] = sub.albedo * shade + glossy
     field = _uneven(rng, (gh, gw), effects.ambient_unevenness)
     # Ambient light is smooth and the substrate texture has 0.12 mm texels (about 2 px): build it at half
@@ -840,7 +850,7 @@ def _ambient_electrons(
         sig2 += float(_defocus_sigma_px(rig, side, np.array([depth]))[0]) ** 2
     if math.sqrt(sig2) / 2 > 0.3:
         amb = as_f32(cv2.GaussianBlur(amb, (0, 0), math.sqrt(sig2) / 2))
-    amb = as_f32(amb * np.float32(level_e))
+    amb *= np.float32(level_e)  # the image being built (owned here): in place
     full = as_f32(cv2.resize(amb, (w, h), interpolation=cv2.INTER_LINEAR))
     if world.boards:
         full = _draw_boards(

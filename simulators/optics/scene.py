@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from simulators.optics.imaging import row_norm
 from simulators.world import (
     CalibrationBoard,
     Part,
@@ -92,7 +93,7 @@ def hit_part(
     rate = np.maximum(-dd[:, 2], 0.08)
     t_top = np.maximum(ts - 1.25 * (hmax + 0.1) / rate - 0.2, 0.0)
     p_sub = oo + ts[:, None] * dd
-    speed_xy = np.linalg.norm(dd[:, :2], axis=1)
+    speed_xy = row_norm(dd[:, :2])
     travel = (ts - t_top) * speed_xy
     margin = part.material_margin_mm(p_sub[:, 0], p_sub[:, 1])
     near = margin - travel < 0.05
@@ -255,7 +256,7 @@ def occluded(world: World, frame2base: FloatArray, pts: FloatArray, eye: FloatAr
     if n == 0:
         return blocked
     vec = eye[None, :] - pts
-    dist = np.linalg.norm(vec, axis=1)
+    dist = row_norm(vec)
     d = vec / dist[:, None]
     for part in world.parts:
         oo, dd = _to_frame(compose(invert(part.part2base), frame2base), pts, d)
@@ -266,7 +267,7 @@ def occluded(world: World, frame2base: FloatArray, pts: FloatArray, eye: FloatAr
         sub_here = part.substrate.height_mm(oo[:, 0], oo[:, 1])
         t_exit = np.minimum((hmax + 0.1 - (oo[:, 2] - sub_here)) / rise + 0.5, dist)
         t_exit = np.maximum(t_exit, 0.02)
-        travel = t_exit * np.linalg.norm(dd[:, :2], axis=1)
+        travel = t_exit * row_norm(dd[:, :2])
         margin = part.material_margin_mm(oo[:, 0], oo[:, 1])
         near = margin - travel < 0.05
         if not np.any(near):
@@ -281,7 +282,7 @@ def occluded(world: World, frame2base: FloatArray, pts: FloatArray, eye: FloatAr
                 np.ascontiguousarray(dd[sel]),
                 np.ascontiguousarray(t_exit[sel]),
                 np.ascontiguousarray(margin[sel]),
-                np.linalg.norm(dd[sel, :2], axis=1),
+                row_norm(dd[sel, :2]),
                 np.ascontiguousarray(frac),
                 packed_height_field(part),
                 float(hmax),
@@ -291,7 +292,7 @@ def occluded(world: World, frame2base: FloatArray, pts: FloatArray, eye: FloatAr
         p = oo[sel, None, :] + tt[..., None] * dd[sel, None, :]
         # Only points within the glue layer's reach of the substrate, and not provably away from the glue
         # (the margin to glue shrinks at most by the in-plane distance travelled), can be inside glue.
-        reach = margin[sel, None] - tt * np.linalg.norm(dd[sel, :2], axis=1)[:, None] < 0.05
+        reach = margin[sel, None] - tt * row_norm(dd[sel, :2])[:, None] < 0.05
         low = (p[..., 2] - part.substrate.height_mm(p[..., 0], p[..., 1]) <= hmax) & reach
         inside = np.zeros(low.shape, dtype=bool)
         if np.any(low):

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from simulators.optics.imaging import row_norm
 from simulators.optics.rig import Rig
 from simulators.optics.scene import Hits, cast
 from simulators.world import World
@@ -93,8 +94,8 @@ def sample_stripe(world: World, cam2base: FloatArray, rig: Rig) -> Stripe:
         return Stripe(theta0[:0], np.zeros((0, 3)), np.zeros(0, np.int64), o, d)
     i0, i1 = max(int(seen[0]) - 1, 0), min(int(seen[-1]) + 1, COARSE_SAMPLES - 1)
     th = theta0[i0 : i1 + 1]
-    gl = np.linalg.norm(np.diff(pl[i0 : i1 + 1], axis=0), axis=1)
-    gr = np.linalg.norm(np.diff(pr[i0 : i1 + 1], axis=0), axis=1)
+    gl = row_norm(np.diff(pl[i0 : i1 + 1], axis=0))
+    gr = row_norm(np.diff(pr[i0 : i1 + 1], axis=0))
     gap = np.fmax(np.nan_to_num(gl, nan=0.0), np.nan_to_num(gr, nan=0.0))
     n_sub = np.clip(np.ceil(gap / MAX_GAP_PX), 1, MAX_SUBDIVISION).astype(np.int64)
     # Piecewise-uniform refinement: interval k gets n_sub[k] samples starting at its left end.
@@ -211,7 +212,7 @@ def _refine_transitions(
 def _line_distance(pts: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
     u = (b - a) / np.linalg.norm(b - a)
     v = pts - a
-    out: FloatArray = np.linalg.norm(v - (v @ u)[:, None] * u[None, :], axis=1)
+    out: FloatArray = row_norm(v - (v @ u)[:, None] * u[None, :])
     return out
 
 

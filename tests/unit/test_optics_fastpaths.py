@@ -23,6 +23,8 @@ from simulators.optics.imaging import (
     pixel_gain,
     roi_in_box,
     roi_of,
+    row_dot,
+    row_norm,
     sensor_to_dn,
     splat,
     splat_box,
@@ -439,3 +441,31 @@ def test_banded_textured_layer_equals_the_whole_image_path(monkeypatch: pytest.M
     general = render_random_section(1003)
     np.testing.assert_array_equal(banded.left, general.left)
     np.testing.assert_array_equal(banded.right, general.right)
+
+
+def test_row_norms_and_dots_sum_as_numpy_does_on_every_layout() -> None:
+    """numpy sums a short row left to right: ``(x*x + y*y) + z*z``; the column-wise versions must give its
+    bits on contiguous, strided, Fortran-ordered and reversed arrays, with inf, nan and signed zeros."""
+    rng = np.random.default_rng(12)
+    base = rng.standard_normal((5000, 4)) * rng.uniform(1e-3, 1e4, (5000, 1))
+    base[:4, 0] = (np.nan, np.inf, -0.0, 0.0)
+    layouts = {
+        "contiguous": np.ascontiguousarray(base[:, :3]),
+        "strided view": base[:, :3],
+        "fortran": np.asfortranarray(base[:, :3]),
+        "every other row": base[::2, :3],
+        "reversed columns": base[:, 2::-1],
+        "two columns": base[:, 1:3],
+    }
+    for name, a in layouts.items():
+        with np.errstate(invalid="ignore"):
+            assert np.array_equal(row_norm(a), np.linalg.norm(a, axis=1), equal_nan=True), name
+            if a.shape[1] == 3:
+                b = a[::-1] * 0.37
+                got, want = row_dot(a, b), np.sum(a * b, axis=1)
+                assert np.array_equal(got, want, equal_nan=True), name
+                assert np.array_equal(np.signbit(got), np.signbit(want)), name
+    # the order matters: summing right to left differs in many rows, so the test above can fail
+    a = layouts["contiguous"][4:]
+    right_first = np.sqrt(a[:, 0] * a[:, 0] + (a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2]))
+    assert np.sum(right_first != np.linalg.norm(a, axis=1)) > 100

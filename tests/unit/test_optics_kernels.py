@@ -407,3 +407,31 @@ def test_sensor_backend_selection(monkeypatch: pytest.MonkeyPatch, restore_senso
     monkeypatch.setattr(imaging, "_SENSOR_BACKEND", BackendSwitch("SIM_SENSOR", "sensor"))
     monkeypatch.delenv("SIM_SENSOR")
     assert imaging.sensor_backend() == "numba"
+
+
+@pytest.mark.parametrize("index", range(len(_parts())))
+def test_the_glue_height_bound_holds_everywhere(index: int) -> None:
+    """The marches skip points above ``_glue_cap``: it must bound the glue thickness at every point (every
+    family, defect, taper and blob), and stay close to it on the bead's crest, or the marches would gain
+    nothing."""
+    part = _parts()[index]
+    tables = world_mod.packed_height_field(part)
+    bound = kernels.glue_height_bound(tables)
+    rng = np.random.default_rng(100 + index)
+    x, y = _points_near(part, rng, 4000)
+    thick = kernels.height_field(x, y, tables, kernels.MODE_SURFACE, 0.0)[1]
+    if part.bead is None:
+        assert bound[2] == 0 and np.isinf(bound[3])  # no bead: the marches evaluate every point
+        return
+    s = kernels.height_field(x, y, tables, kernels.MODE_CLOSEST, 0.0)[0]
+    cap = np.array(
+        [
+            kernels._glue_cap(bound, tables[4], float(a), float(b), float(c))
+            for a, b, c in zip(s, x, y, strict=True)
+        ]
+    )
+    assert np.all(thick <= cap), float(np.max(thick - cap))
+    on = thick > 0.05
+    assert np.count_nonzero(on) > 100
+    # a useful bound: about the glue's height on the crest (the flanks are lower than the crest)
+    assert float(np.percentile(cap[on] / thick[on], 5)) < 1.05

@@ -137,6 +137,9 @@ def test_the_kernels_release_the_gil() -> None:
         kernels._glue_slopes,
         kernels._bilinear_splat,
         kernels._wrap_texel_maps,
+        kernels._texel_band,
+        kernels._shade_band,
+        kernels._nearest_level,
     )
     for kernel in compiled:
         assert kernel.targetoptions.get("nogil") is True, kernel
@@ -200,3 +203,39 @@ def test_the_compiled_glue_layer_equals_its_numpy_steps(monkeypatch: pytest.Monk
         ref_cover, ref_value = original(*args)
         assert np.array_equal(cover, ref_cover) and np.array_equal(value, ref_value)
         assert (cover > 0).sum() > 100
+
+
+def test_the_compiled_texture_bands_equal_the_numpy_steps(backends: None) -> None:
+    """``_textured_in_bands`` with its two compiled passes per band against its numpy steps."""
+    rng = np.random.default_rng(4)
+    shape = (30, 37)  # a coarse grid, interpolated to 70 x 90 (two bands and a part of one)
+    grids = (
+        rng.uniform(0.1, 0.9, shape[0] * shape[1]),
+        rng.uniform(-9000.0, 9000.0, shape[0] * shape[1]),  # texel u, v: many tiles away
+        rng.uniform(-9000.0, 9000.0, shape[0] * shape[1]),
+        rng.uniform(0.5, 1.5, shape[0] * shape[1]),
+    )
+    mx, my = render._grid_maps(90, 70, 12 / 2.4)
+    tex = rng.uniform(0.2, 2.0, (64, 64)).astype(np.float32)
+    set_height_field_backend("numba")
+    amb, field = render._textured_in_bands(grids, shape, mx, my, tex)
+    set_height_field_backend("numpy")
+    ref_amb, ref_field = render._textured_in_bands(grids, shape, mx, my, tex)
+    assert amb.dtype == np.float32 and np.array_equal(amb, ref_amb)
+    assert np.array_equal(field, ref_field)
+    assert float(np.std(amb)) > 0.05  # textured, not blank
+
+
+def test_the_compiled_sigma_levels_equal_argmin(backends: None) -> None:
+    """Spots go to the nearest level in log space, the first of ties, as ``argmin`` picks."""
+    logs = np.log(imaging.SIGMA_LEVELS_PX)
+    between = 0.5 * (logs[:-1] + logs[1:])  # ties in exact arithmetic, near-ties in floats
+    rng = np.random.default_rng(3)
+    log_sigma = np.concatenate([between, logs, rng.uniform(-2.0, 4.0, 500), [np.nan, -np.inf, np.inf]])
+    set_sensor_backend("numba")
+    compiled = imaging._nearest_level(log_sigma)
+    set_sensor_backend("numpy")
+    reference = imaging._nearest_level(log_sigma)
+    assert np.array_equal(compiled, reference)
+    assert np.array_equal(reference, np.abs(log_sigma[:, None] - logs[None, :]).argmin(axis=1))
+    assert set(reference.tolist()) == set(range(len(logs)))
