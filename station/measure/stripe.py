@@ -55,6 +55,9 @@ class StripeCurve:
     axis: str
     noise_grey: float
     sigma_px: float = 0.0
+    # n x 4 where a run ends at a centre: the run's sub-pixel end (x, y) and the unit direction out of the
+    # run (dx, dy); NaN elsewhere (subpixel_run_ends)
+    run_end_px: FloatArray | None = None
 
     def __len__(self) -> int:
         return len(self.points_px)
@@ -189,6 +192,7 @@ def extract_centres(
     min_contrast_grey: float = 3.0,
     min_snr: float = 2.0,
     sigma_px: float | None = None,
+    subpixel_ends: bool = True,
 ) -> StripeCurve:
     """Sub-pixel stripe centres (Steger) inside ``roi_px`` (x1, y1, x2, y2 inclusive; None = all).
 
@@ -289,8 +293,13 @@ def extract_centres(
     px = cols + tt * nx + x1
     py = rows + tt * ny + y1
     pts = np.column_stack([px, py]).astype(np.float64)
-    order = np.argsort(pts[:, 0] if axis == "columns" else pts[:, 1], kind="stable")
     normals = np.column_stack([nx, ny]).astype(np.float64)
+    ends = None
+    if subpixel_ends:
+        offset = np.array([x1, y1], dtype=np.float64)
+        end_px, end_dir = subpixel_run_ends(sub, pts - offset, normals, fwhm, noise, pixels=(rows, cols))
+        ends = np.hstack([end_px + offset, end_dir])
+    order = np.argsort(pts[:, 0] if axis == "columns" else pts[:, 1], kind="stable")
     return StripeCurve(
         pts[order],
         c[ok].astype(np.float64)[order],
@@ -299,7 +308,192 @@ def extract_centres(
         axis,
         noise,
         sigma,
+        None if ends is None else ends[order],
     )
+
+
+_NEAR_DR, _NEAR_DC = (a.ravel() for a in np.mgrid[-2:3, -2:3])
+_NEAR_DR, _NEAR_DC = _NEAR_DR[(_NEAR_DR != 0) | (_NEAR_DC != 0)], _NEAR_DC[(_NEAR_DR != 0) | (_NEAR_DC != 0)]
+
+
+def run_ends(
+    points_px: FloatArray,
+    normals_px: FloatArray,
+    pixels: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
+    *,
+    link_px: float = 1.6,
+    line_px: float = 6.0,
+) -> tuple[NDArray[np.int64], FloatArray]:
+    """The centres where a run of the stripe stops, and the unit direction out of the run at each.
+
+    A centre ends a run in direction ``t`` (along the stripe, perpendicular to its normal) when no other
+    centre within ``link_px`` lies ahead of it along ``t`` (by more than a third of a pixel) and one lies
+    behind it. A centre without neighbours on either side is a speck, not a run, and is left out.
+    ``pixels`` (row, column of the pixel each centre came from, at most one centre per pixel, as
+    :func:`extract_centres` makes them) lets the neighbours come from the 5 x 5 pixels around each centre
+    (a centre lies within half a pixel of its own): a few dozen array operations instead of a distance
+    matrix or a tree.
+    """
+    n = len(points_px)
+    none = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
+    if n < 3:
+        return none
+    tangent = np.column_stack([-normals_px[:, 1], normals_px[:, 0]])
+    if pixels is None:
+        pixels = (np.round(points_px[:, 1]).astype(np.int64), np.round(points_px[:, 0]).astype(np.int64))
+    rows, cols = pixels[0] - pixels[0].min() + 2, pixels[1] - pixels[1].min() + 2
+    grid = np.full((int(rows.max()) + 3, int(cols.max()) + 3), -1, dtype=np.int32)
+    grid[rows, cols] = np.arange(n, dtype=np.int32)
+    grid_ok = np.count_nonzero(grid >= 0) == n  # else two centres share a pixel: the grid cannot hold them
+    third = 1.0 / 3.0
+    if grid_ok:
+        # every centre against the centres on the 24 pixels around its own, in one n x 24 pass
+        j = grid[rows[:, None] + _NEAR_DR[None, :], cols[:, None] + _NEAR_DC[None, :]]
+        has = j >= 0
+        d = points_px[np.where(has, j, 0)] - points_px[:, None, :]
+        near = has & (np.einsum("nkj,nkj->nk", d, d) <= link_px**2)
+        ahead = np.einsum("nkj,nj->nk", d, tangent)
+        fwd = np.any(near & (ahead > third), axis=1)
+        back = np.any(near & (ahead < -third), axis=1)
+    else:
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(points_px).query_pairs(link_px, output_type="ndarray")
+        if len(pairs) == 0:
+            return none
+        fwd = np.zeros(n, dtype=bool)
+        back = np.zeros(n, dtype=bool)
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = points_px[j] - points_px[i]
+        ahead_i = np.einsum("kj,kj->k", d, tangent[i])  # j ahead of i along i's tangent
+        ahead_j = -np.einsum("kj,kj->k", d, tangent[j])  # i ahead of j along j's tangent
+        fwd[i[ahead_i > third]] = True
+        back[i[ahead_i < -third]] = True
+        fwd[j[ahead_j > third]] = True
+        back[j[ahead_j < -third]] = True
+    idx_f = np.nonzero(back & ~fwd)[0]
+    idx_b = np.nonzero(fwd & ~back)[0]
+    idx = np.concatenate([idx_f, idx_b]).astype(np.int64)
+    if len(idx) == 0:
+        return idx, np.zeros((0, 2))
+    out = np.vstack([tangent[idx_f], -tangent[idx_b]])
+    # At a run's tip the Hessian's axes turn (the blob's curvature along the stripe competes with the one
+    # across it), so the direction out of the run is the principal axis of its last centres instead: those
+    # within line_px behind the end.
+    rel = points_px[None, :, :] - points_px[idx][:, None, :]  # ends x n x 2
+    behind = (np.einsum("enk,enk->en", rel, rel) <= line_px**2) & (np.einsum("enk,ek->en", rel, out) < 0.0)
+    w = behind.astype(np.float64)
+    count = w.sum(axis=1) + 1.0  # with the end itself (at rel = 0)
+    rx, ry = rel[..., 0], rel[..., 1]
+    mx, my = (w * rx).sum(axis=1) / count, (w * ry).sum(axis=1) / count
+    sxx = (w * rx * rx).sum(axis=1) / count - mx * mx
+    syy = (w * ry * ry).sum(axis=1) / count - my * my
+    sxy = (w * rx * ry).sum(axis=1) / count - mx * my
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the principal axis of the 2 x 2 scatter
+    axis = np.column_stack([np.cos(theta), np.sin(theta)])
+    axis *= np.where(np.einsum("ek,ek->e", axis, out) < 0.0, -1.0, 1.0)[:, None]
+    use = count >= 4.0
+    out[use] = axis[use]
+    return idx, out
+
+
+# Phi^-1(1 - 0.2): how far past a Gaussian-blurred edge (in blur sigmas) its light falls to 20 %
+_EDGE_Z_20 = 0.8416212335729143
+
+
+def subpixel_run_ends(
+    raw: NDArray[np.float32],
+    points_px: FloatArray,
+    normals_px: FloatArray,
+    fwhm_px: float,
+    noise_grey: float,
+    *,
+    pixels: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
+    level_from_px: float = 4.0,
+    tail_blurs: float = 1.0,
+    tail_px: float = 0.25,
+    max_shift_px: float = 3.0,
+    bias_px: float = 0.17,
+) -> tuple[FloatArray, FloatArray]:
+    """Where each run of the stripe really ends, to sub-pixel, from the light along it: (n x 2 end
+    positions, NaN where a centre ends no run or no end was found; n x 2 unit directions out of the run).
+
+    Why: a run's last centre is the last pixel whose smoothed ridge passes the detector's tests, and the
+    speckle decides which pixel that is (a dim speckle blob next to a bright or saturated stretch fails the
+    junction test for two or three pixels, so the run stops short). Every end is on the pixel grid, and the
+    two cameras' pixel footprints nearly coincide on the section, so a gap's toe jumped by a footprint
+    (0.06 mm) between re-renders in both cameras at once. Here the unsmoothed light across the stripe
+    (``raw``, background beside it removed) is summed at quarter-pixel steps along the run's line, from
+    ``level_from_px`` inside the last centre to ``max_shift_px`` past it, against its mean over the run's
+    last pixels (the level). The end is where that sum first falls under 20 % of the level, moved back by
+    0.84 blur sigmas (where a Gaussian-blurred edge falls to 20 %; the blur is the stripe's own across
+    sigma there, as the lens and sheet blur it both ways); low on the edge the speckle moves the crossing
+    least. Where the light falls from 50 % to 20 % more slowly than such an edge (by more than
+    ``tail_blurs`` x 0.84 sigmas + ``tail_px``), the tail is the glow of translucent glue past the edge and
+    the 50 % crossing is the end. ``bias_px`` moves every end that far back into its run: the mean offset
+    of these ends from the true toes on rendered gap toes of the three glues (white and blue glue's lit thin
+    film at the toe carries the light a little past it). At the gap toes of 5 beads x 10 renders per glue the
+    spread of one camera's end fell from 0.70 to 0.59 px (black glue; blue 1.0 to 0.87 px) and of the two
+    cameras' mean from 0.51 to 0.45 px (blue 0.70 to 0.60 px); the two cameras' errors are independent
+    (correlation 0.1), so their mean is the toe (toes.substrate_end_toe).
+    """
+    out = np.full((len(points_px), 2), np.nan)
+    out_dir = np.full((len(points_px), 2), np.nan)
+    idx, t_out = run_ends(points_px, normals_px, pixels)
+    if len(idx) == 0:
+        return out, out_dir
+    out_dir[idx] = t_out
+    h = max(2, int(np.ceil(fwhm_px)))
+    v = np.arange(-h, h + 1, dtype=np.float64)
+    vb = np.concatenate([np.arange(-h - 3, -h), np.arange(h + 1, h + 4)]).astype(np.float64)
+    u = np.arange(-level_from_px, max_shift_px + 0.76, 0.25)
+    n_e, n_u = len(idx), len(u)
+    p = points_px[idx]
+    nrm = np.column_stack([-t_out[:, 1], t_out[:, 0]])
+    base = p[:, None, :] + u[None, :, None] * t_out[:, None, :]  # ends x u x 2
+
+    def sample(offsets: FloatArray) -> NDArray[np.float32]:
+        q = base[:, :, None, :] + offsets[None, None, :, None] * nrm[:, None, None, :]
+        mx = q[..., 0].reshape(n_e * n_u, -1).astype(np.float32)
+        my = q[..., 1].reshape(n_e * n_u, -1).astype(np.float32)
+        vals = cv2.remap(raw, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return np.asarray(vals, dtype=np.float32).reshape(n_e, n_u, -1)
+
+    bg = sample(vb).sum(axis=2) / np.float32(len(vb))  # beside the stripe, three pixels out each side
+    across = sample(v) - bg[:, :, None]  # ends x u x v: the light across the stripe, background removed
+    light = across.sum(axis=2)  # ends x u
+    inside = u <= -1.0
+    n_in = float(np.count_nonzero(inside))
+    level = light[:, inside].sum(axis=1) / n_in
+    prof = np.maximum(across[:, inside, :].sum(axis=1) / n_in, 0.0)  # the across profile inside the end
+    tot = np.maximum(prof.sum(axis=1), 1e-9)
+    mean_v = (prof @ v) / tot
+    blur = np.sqrt(np.maximum((prof @ (v * v)) / tot - mean_v**2, 0.0))
+    start = int(np.searchsorted(u, -1.0))
+    bright = level > max(5.0 * noise_grey * np.sqrt(len(v)), 1.0)
+    rows_e = np.arange(n_e)
+
+    def crossing(fraction: float) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """Per end: where the light first falls under ``fraction`` of its level (u), and whether it does."""
+        thr = fraction * level
+        below = light[:, start:] < thr[:, None]
+        hit = np.any(below, axis=1)
+        k = start + np.argmax(below, axis=1)
+        k0 = np.maximum(k - 1, 0)
+        a0, a1 = light[rows_e, k0], light[rows_e, k]
+        frac = np.where(a0 != a1, (a0 - thr) / np.where(a0 != a1, a0 - a1, 1.0), 0.0)
+        return u[k0] + frac * (u[k] - u[k0]), hit & (k > 0)
+
+    u20, hit20 = crossing(0.2)
+    u50, hit50 = crossing(0.5)
+    z_blur = _EDGE_Z_20 * blur
+    # a Gaussian-blurred edge falls from 50 % to 20 % within 0.84 blur sigmas; a longer tail is the glow of
+    # translucent glue beyond the edge, under which a 20 % threshold runs on into the bead
+    sharp = u20 - u50 <= tail_blurs * z_blur + tail_px
+    u_e = np.where(sharp, u20 - z_blur, u50) - bias_px
+    good = bright & hit20 & hit50 & (np.abs(u_e) <= max_shift_px)
+    out[idx[good]] = p[good] + u_e[good, None] * t_out[good]
+    return out, out_dir
 
 
 def _line_centroids(
@@ -843,6 +1037,9 @@ class StripeCloud:
     plane_sigma_mm: float
     coverage_left: float
     coverage_right: float
+    # per point: where its camera's run of stripe ends, on the laser plane (mm), when the point is the last
+    # placed one of a run with a sub-pixel end (StripeCurve.run_end_px); NaN elsewhere
+    run_end_mm: FloatArray | None = None
 
 
 def empty_cloud() -> StripeCloud:
@@ -1003,6 +1200,57 @@ def _consistent_with_other(
     return out & (seen | ~np.any(near, axis=1) | along)
 
 
+def _ends_to_move(
+    curve: StripeCurve,
+    placed: NDArray[np.bool_],
+    *,
+    reach_px: float = 3.0,
+    across_px: float = 1.0,
+    stand_in_px: float = 2.0,
+) -> tuple[NDArray[np.int64], FloatArray]:
+    """Which placed centres of one camera move to a sub-pixel run end, and where (distorted pixels).
+
+    For every run end of the curve (``StripeCurve.run_end_px``), the outermost placed centre of the run (not
+    past its last centre) within ``reach_px`` of the end and within ``across_px`` of its line goes to the
+    end along the line. It is the last centre itself where that was placed; where the matching refused it
+    (a dim centre next to the bead, pulled across the stripe by the corner it sits in, fails the
+    continuation's line test), the last placed one before it stands in, so the run still ends at its edge.
+    """
+    none = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
+    ends = curve.run_end_px
+    if ends is None or len(ends) != len(curve):
+        return none
+    has = np.nonzero(np.all(np.isfinite(ends), axis=1))[0]
+    cand = np.nonzero(placed)[0]
+    if len(has) == 0 or len(cand) == 0:
+        return none
+    end_px, t_out = ends[has, :2], ends[has, 2:]
+    rel = curve.points_px[cand][None, :, :] - end_px[:, None, :]  # ends x placed x 2
+    along = np.einsum("epk,ek->ep", rel, t_out)
+    across = np.abs(rel[..., 0] * -t_out[:, None, 1] + rel[..., 1] * t_out[:, None, 0])
+    # not past the run's own last centre (a centre ahead of it belongs to the next run)
+    own = np.einsum("ek,ek->e", curve.points_px[has] - end_px, t_out)
+    near = (
+        (np.hypot(rel[..., 0], rel[..., 1]) <= reach_px)
+        & (across <= across_px)
+        & (along <= own[:, None] + 0.5)
+    )
+    ok = np.any(near, axis=1)
+    if not np.any(ok):
+        return none
+    pick = np.argmax(np.where(near, along, -np.inf), axis=1)[ok]
+    which = cand[pick]
+    shift = -along[ok, pick]
+    # a stand-in (the run's last centre was refused) moves at most stand_in_px: a refused end of more is
+    # the bead's glow or a junction beside the stripe, which the matching refused rightly
+    keep = (which == has[ok]) | (np.abs(shift) <= stand_in_px)
+    which, shift, t_ok = which[keep], shift[keep], t_out[ok][keep]
+    # the moved centre keeps its place across the stripe and takes the end's place along it
+    target = curve.points_px[which] + shift[:, None] * t_ok
+    which, first = np.unique(which, return_index=True)
+    return which.astype(np.int64), target[first]
+
+
 def triangulate_stripes(
     rig: StereoRig,
     left: StripeCurve,
@@ -1013,6 +1261,7 @@ def triangulate_stripes(
     monocular: bool = True,
     mono_agree_px: float = 0.7,
     continue_runs: bool = True,
+    run_ends_mm: bool = True,
 ) -> StripeCloud:
     """Stereo-match two stripes along their epipolar lines, triangulate, and complete them by the laser plane.
 
@@ -1120,6 +1369,14 @@ def triangulate_stripes(
                     ul[idx] = proj_l
                 mono[idx] = True
                 final[idx] = True
+    end_mm = np.full((len(ul), 3), np.nan)
+    if run_ends_mm:
+        for side, lo_i, hi_i, curve in (("left", 0, n_left, left), ("right", n_left, len(ul), right)):
+            moved, end_px = _ends_to_move(curve, final[lo_i:hi_i])
+            if len(moved) == 0:
+                continue
+            end_und = undistort_px(rig.camera(side), end_px)
+            end_mm[lo_i + moved] = ray_plane_points(ideal, end_und, side, origin, normal)
     return StripeCloud(
         pts[final],
         _undistorted_to_pixels(rig, "left", ul[final]),
@@ -1131,4 +1388,5 @@ def triangulate_stripes(
         sigma,
         float(np.mean(final[:n_left])),
         float(np.mean(final[n_left:])),
+        end_mm[final],
     )

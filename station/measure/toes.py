@@ -49,6 +49,11 @@ class ToeSettings:
     long_gap_mm: float = 0.25  # longer than this and than ...
     long_gap_blurs: float = 2.5  # ... this many blurs, it may end up to 3 band floors above it (blur)
     gap_end_steps: float = 0.5  # the toe lies this many point spacings inward of the substrate end of a gap
+    # with per-camera points (analyse_section's from_left): each camera's first substrate point after a gap
+    # counts if it lies within this many spacings of the first of all, and its run's sub-pixel end
+    # (run_end_mm) replaces it if that lies within gap_run_end_steps spacings of it
+    gap_camera_steps: float = 4.0
+    gap_run_end_steps: float = 8.0
     steep_landing: bool = True  # a flank that drops through the fit band between two samples lands at its toe
     exclusion_blurs: float = 1.5  # flank points nearer the toe than this many blurs are rounded by the blur
     min_side_mm: float = 0.4  # a substrate side shorter than this is "not visible"
@@ -113,9 +118,47 @@ def fit_plane(
 
 
 def _polyfit(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
+    """``np.polyfit`` (highest power first) by the centred normal equations for a line or a parabola.
+
+    The section fits a few dozen to a few hundred points a dozen times; ``np.polyfit``'s scaled SVD costs
+    ten times more there, and centring keeps the normal equations as well conditioned as the data.
+    """
     deg = min(degree, max(len(x) - 1, 0))
-    coef: FloatArray = np.polyfit(x, y, deg) if len(x) > deg else np.array([float(np.mean(y))])
-    return coef
+    if len(x) <= deg or deg == 0:
+        return np.array([float(np.mean(y))])
+    if deg > 2:
+        out: FloatArray = np.polyfit(x, y, deg)
+        return out
+    xm, ym = float(np.mean(x)), float(np.mean(y))
+    t, v = x - xm, y - ym
+    stt = float(t @ t)
+    if stt <= 0.0:
+        out = np.polyfit(x, y, deg)  # all x equal: np.polyfit's answer (and warning)
+        return out
+    if deg == 1:
+        b = float(t @ v) / stt
+        return np.array([b, ym - b * xm])
+    t2 = t * t
+    m = np.array([[float(t2 @ t2), float(t2 @ t), stt], [float(t2 @ t), stt, 0.0], [stt, 0.0, float(len(t))]])
+    rhs = np.array([float(t2 @ v), float(t @ v), 0.0])
+    try:
+        c2, c1, c0 = np.linalg.solve(m, rhs)
+    except np.linalg.LinAlgError:
+        out = np.polyfit(x, y, deg)
+        return out
+    c0 += ym
+    return np.array([c2, c1 - 2.0 * c2 * xm, c2 * xm * xm - c1 * xm + c0])
+
+
+def _median(a: FloatArray) -> float:
+    """``float(np.median(a))`` of a non-empty 1-D array without NaN (the same value), by one partition."""
+    flat = np.asarray(a, dtype=np.float64).ravel()
+    n = int(flat.size)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(flat, k)[k])
+    part = np.partition(flat, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2.0)
 
 
 def _fit_toe(
@@ -141,7 +184,7 @@ def _fit_toe(
         se = float(np.sqrt(max(var * float(np.linalg.pinv(design.T @ design)[0, 0]), 1e-30)))
         if abs(float(coef[0])) > curvature_sigmas * se:
             return float(coef[2])
-    return float(np.polyval(np.polyfit(h_band, s_band, 1), 0.0))
+    return float(_polyfit(h_band, s_band, 1)[1])  # s at h = 0
 
 
 def foot_index(
@@ -252,7 +295,16 @@ def ghost_points(s: FloatArray, h: FloatArray, *, reach_mm: float, drop_mm: floa
     return out
 
 
-def substrate_end_toe(s: FloatArray, g: int, *, steps: float = 0.5) -> float:
+def substrate_end_toe(
+    s: FloatArray,
+    g: int,
+    *,
+    steps: float = 0.5,
+    cam: NDArray[np.int64] | None = None,
+    end_s: FloatArray | None = None,
+    camera_steps: float = 4.0,
+    run_end_steps: float = 8.0,
+) -> float:
     """The toe of a flank whose stripe breaks off before the substrate: where the stripe resumes on the
     substrate, moved ``steps`` point spacings back towards the bead.
 
@@ -264,11 +316,34 @@ def substrate_end_toe(s: FloatArray, g: int, *, steps: float = 0.5) -> float:
     often in near-coincident pairs, so the median of single steps flips between the pairs' offset and a
     pixel's footprint from one frame to the next, and so did the toe. No seed is needed, so the toe is the
     data's in a one-sided detection too.
+
+    With ``cam`` (per point: 1 left camera, 0 right, -1 unknown) each camera gives its own estimate: its
+    first point after the gap (within ``camera_steps`` spacings of the first of all), or where that point's
+    run of stripe ends to sub-pixel (``end_s``, the s of ``StripeCloud.run_end_mm``; NaN where none). The
+    toe is their mean. The two cameras' pixel footprints nearly coincide on the section, so the first point
+    of all jumps by a whole footprint in both at once; the sub-pixel ends do not, and their errors (the
+    speckle at each camera's end) are independent (correlation 0.1 on 80 gap toes), so the mean halves
+    their variance.
     """
     s_sub = float(s[g + 1])
     after = s[g + 1 : g + 17]
     spacing = float(abs(after[-1] - after[0]) / (len(after) - 1)) if len(after) >= 4 else 0.0
     inward = float(np.sign(s[g] - s[g + 1]))
+    if cam is not None and len(after) >= 4:
+        cams = cam[g + 1 : g + 17]
+        ends = end_s[g + 1 : g + 17] if end_s is not None else np.full(len(after), np.nan)
+        estimates = []
+        for c in (0, 1):
+            mine = np.nonzero(cams == c)[0]
+            if len(mine) == 0 or abs(float(after[mine[0]] - after[0])) > camera_steps * spacing:
+                continue
+            first, end = float(after[mine[0]]), float(ends[mine[0]])
+            if np.isfinite(end) and abs(end - first) <= run_end_steps * spacing:
+                estimates.append(end)
+            else:
+                estimates.append(first + inward * steps * spacing)
+        if estimates:
+            return float(np.mean(estimates))
     return s_sub + inward * steps * spacing
 
 
@@ -277,15 +352,29 @@ def analyse_section(
     *,
     initial_keypoints_mm: FloatArray | None = None,
     settings: ToeSettings | None = None,
+    from_left: NDArray[np.bool_] | None = None,
+    run_end_mm: FloatArray | None = None,
 ) -> Section | None:
     """The section from triangulated stripe points (N x 3, left camera frame). None when too few points.
+
+    ``from_left`` and ``run_end_mm`` (``StripeCloud.from_left``, ``.run_end_mm``, per point) let a gap's toe
+    come from each camera's own sub-pixel stripe end (:func:`substrate_end_toe`); without them it is the
+    first point after the gap.
 
     ``initial_keypoints_mm`` (A..E, e.g. the refined cascade points) orient the stripe (D before E) and
     seed the bead zone; without them the zone comes from the height profile alone.
     """
     cfg = settings or ToeSettings()
     pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    # which camera's stripe centre each point came from (StripeCloud.from_left): -1 where unknown
+    cam = np.full(len(pts), -1, dtype=np.int64)
+    if from_left is not None and len(from_left) == len(pts):
+        cam = np.asarray(from_left, dtype=bool).astype(np.int64)
+    ends = np.full((len(pts), 3), np.nan)
+    if run_end_mm is not None and len(run_end_mm) == len(pts):
+        ends = np.asarray(run_end_mm, dtype=np.float64).reshape(-1, 3)
+    finite = np.all(np.isfinite(pts), axis=1)
+    pts, cam, ends = pts[finite], cam[finite], ends[finite]
     if len(pts) < cfg.min_points:
         return None
     origin, normal, inl = fit_plane(pts, cfg.plane_tol_mm)
@@ -293,7 +382,7 @@ def analyse_section(
         return None
     inlier_fraction = float(np.mean(inl))
     plane_rms = float(np.sqrt(np.mean(((pts[inl] - origin) @ normal) ** 2)))
-    pts = pts[inl]
+    pts, cam, ends = pts[inl], cam[inl], ends[inl]
     centred = pts - origin
     centred -= np.outer(centred @ normal, normal)  # project into the plane
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
@@ -310,7 +399,8 @@ def analyse_section(
     s = centred @ axis_s
     r = centred @ axis_r
     order = np.argsort(s)
-    s, r, pts = s[order], r[order], pts[order]
+    s, r, pts, cam, ends = s[order], r[order], pts[order], cam[order], ends[order]
+    end_s = (ends - origin) @ axis_s  # NaN where the point ends no run
     flags: list[str] = []
 
     # --- substrate: points outside the bead zone, refitted on those near the line
@@ -334,9 +424,7 @@ def analyse_section(
     coef = _polyfit(s[outside], r[outside], cfg.substrate_degree)
     for _ in range(4):
         res = r - np.polyval(coef, s)
-        noise = max(
-            1.4826 * float(np.median(np.abs(res[outside] - np.median(res[outside])))), cfg.noise_floor_mm
-        )
+        noise = max(1.4826 * _median(np.abs(res[outside] - _median(res[outside]))), cfg.noise_floor_mm)
         near = np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm)
         if seeded:
             near &= outside
@@ -351,12 +439,14 @@ def analyse_section(
     above_floor = height >= -max(5.0 * noise, 0.03)
     if np.sum(above_floor) >= cfg.min_points and not np.all(above_floor):
         s, r, pts, height = s[above_floor], r[above_floor], pts[above_floor], height[above_floor]
+        cam, end_s = cam[above_floor], end_s[above_floor]
     if cfg.ghost_drop_mm > 0:
         real = ~ghost_points(
             s, height, reach_mm=cfg.ghost_reach_mm, drop_mm=max(cfg.ghost_drop_mm, 10.0 * noise)
         )
         if np.sum(real) >= cfg.min_points and not np.all(real):
-            s, r, pts, height = s[real], r[real], pts[real], height[real]
+            s, r, pts, height, cam = s[real], r[real], pts[real], height[real], cam[real]
+            end_s = end_s[real]
 
     # --- apex and the bead run around it
     k_smooth = 5 if len(height) >= 15 else 1
@@ -367,7 +457,7 @@ def analyse_section(
         # too) can outweigh the crown in a short moving average and become the apex of nothing. A running
         # median over apex_zone_mm of stripe cannot be won by a cluster narrower than half of it: it finds
         # the bead, and the apex is the moving average's top within apex_zone_reach_mm of it.
-        spacing = max(float(np.median(np.diff(s))), 1e-6)
+        spacing = max(_median(np.diff(s)), 1e-6)
         k_zone = int(np.clip(round(cfg.apex_zone_mm / spacing), 5, 41))
         i_zone = int(np.argmax(_running_median(height, k_zone)))
         around = np.nonzero(np.abs(s - s[i_zone]) <= cfg.apex_zone_reach_mm)[0]
@@ -440,7 +530,15 @@ def analyse_section(
                 lo_s, hi_s = min(s_in, s_out), max(s_in, s_out)
                 flank_inside = toe is not None and lo_s <= toe <= hi_s
                 if cfg.gap_toe == "substrate":
-                    toe = substrate_end_toe(s_side, g, steps=cfg.gap_end_steps)
+                    toe = substrate_end_toe(
+                        s_side,
+                        g,
+                        steps=cfg.gap_end_steps,
+                        cam=cam[idx],
+                        end_s=end_s[idx],
+                        camera_steps=cfg.gap_camera_steps,
+                        run_end_steps=cfg.gap_run_end_steps,
+                    )
                 elif cfg.gap_toe == "flank" and flank_inside:
                     pass  # the flank's extrapolation to the substrate, where it lands inside the gap
                 elif seed_s is not None:
@@ -569,15 +667,15 @@ def apex_point(
     if len(win) >= 6:
         tw, dw = t[win], dist[win]
         keep = np.ones(len(win), dtype=bool)
-        qd = np.polyfit(tw, dw, 2)
+        qd = _polyfit(tw, dw, 2)
         for _ in range(4):
             res = dw - np.polyval(qd, tw)
-            scale = max(1.4826 * float(np.median(np.abs(res[keep]))), noise_mm)
+            scale = max(1.4826 * _median(np.abs(res[keep])), noise_mm)
             new = np.abs(res) <= clip_sigmas * scale
             if np.sum(new) < 6 or np.array_equal(new, keep):
                 break
             keep = new
-            qd = np.polyfit(tw[keep], dw[keep], 2)
+            qd = _polyfit(tw[keep], dw[keep], 2)
         if qd[0] < 0:
             t_q = float(np.clip(-qd[1] / (2 * qd[0]), tw[keep].min(), tw[keep].max()))
             d_q = float(np.polyval(qd, t_q))
@@ -634,6 +732,8 @@ def safe_analyse_section(
     *,
     initial_keypoints_mm: FloatArray | None = None,
     settings: ToeSettings | None = None,
+    from_left: NDArray[np.bool_] | None = None,
+    run_end_mm: FloatArray | None = None,
 ) -> Section | None:
     """:func:`analyse_section` that turns numerical failures on degenerate point sets into "no section".
 
@@ -642,6 +742,12 @@ def safe_analyse_section(
     """
     with np.errstate(all="ignore"):
         try:
-            return analyse_section(points_mm, initial_keypoints_mm=initial_keypoints_mm, settings=settings)
+            return analyse_section(
+                points_mm,
+                initial_keypoints_mm=initial_keypoints_mm,
+                settings=settings,
+                from_left=from_left,
+                run_end_mm=run_end_mm,
+            )
         except (np.linalg.LinAlgError, ValueError, FloatingPointError):
             return None

@@ -12,6 +12,8 @@ from station.measure.stripe import (
     block_centroids_px,
     epipolar_crossings,
     extract_centres,
+    run_ends,
+    subpixel_run_ends,
     triangulate_stripes,
 )
 
@@ -398,3 +400,132 @@ def test_crossings_both_ways_equal_the_two_one_way_calls(pair) -> None:  # type:
     np.testing.assert_array_equal(n_r, c_r)
     np.testing.assert_allclose(hits_r, one_r, atol=1e-9)
     np.testing.assert_allclose(hits_l, one_l, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- sub-pixel ends of stripe runs
+
+
+def _phi(x: np.ndarray) -> np.ndarray:
+    from scipy.special import ndtr
+
+    return np.asarray(ndtr(x), dtype=np.float64)
+
+
+def ending_stripe(
+    x_end: float,
+    *,
+    sigma_px: float = 1.3,
+    peak: float = 200.0,
+    tail: float = 0.0,
+    tail_px: float = 8.0,
+    speckle_seed: int | None = None,
+    noise: float = 0.0,
+    seed: int = 0,
+) -> np.ndarray:
+    """A horizontal Gaussian stripe (row 30.3) lit from x = 15 to ``x_end``: the lit surface ends in a step,
+    blurred like the stripe itself (the renderer's spots are round). ``tail`` adds a glow past the end (that
+    fraction of the level, fading over ``tail_px``: translucent glue); ``speckle_seed`` multiplies the light
+    by laser speckle as the optics simulator makes it (std/mean 0.45, grain 2.2 px)."""
+    h, w = 60, 120
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    lit = _phi((x_end - xx) / sigma_px)
+    along = lit + tail * (1.0 - lit) * np.exp(-np.maximum(xx - x_end, 0.0) / tail_px)
+    img = peak * np.exp(-0.5 * (yy - 30.3) ** 2 / sigma_px**2) * along * _phi((xx - 15.0) / sigma_px)
+    if speckle_seed is not None:
+        import cv2
+
+        rng = np.random.default_rng(speckle_seed)
+        re = cv2.GaussianBlur(rng.normal(size=(h, w)).astype(np.float32), (0, 0), 1.1)
+        im = cv2.GaussianBlur(rng.normal(size=(h, w)).astype(np.float32), (0, 0), 1.1)
+        field = re * re + im * im
+        img = img * (0.55 + 0.45 * field / field.mean())
+    img = 8.0 + img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def right_end(curve) -> tuple[float, float, np.ndarray]:  # type: ignore[no-untyped-def]
+    """(x of the last centre, x of the sub-pixel end, direction) of the run's right end."""
+    ends = curve.run_end_px
+    assert ends is not None
+    found = np.all(np.isfinite(ends), axis=1) & (ends[:, 2] > 0.5)
+    assert np.any(found)
+    i = int(np.flatnonzero(found)[np.argmax(curve.points_px[found, 0])])
+    return float(curve.points_px[:, 0].max()), float(ends[i, 0]), ends[i, 2:]
+
+
+def test_run_ends_are_the_ends_of_each_run_with_the_direction_out_of_it() -> None:
+    xs = np.concatenate([np.arange(10.0, 31.0), np.arange(36.0, 51.0)])
+    pts = np.vstack([np.column_stack([xs, np.full(len(xs), 50.2)]), [[80.0, 80.0]]])  # and a lone speck
+    normals = np.tile([0.0, 1.0], (len(pts), 1))
+    idx, out = run_ends(pts, normals)
+    got = {(float(pts[i, 0]), float(np.sign(d[0]))) for i, d in zip(idx, out, strict=True)}
+    assert got == {(10.0, -1.0), (30.0, 1.0), (36.0, -1.0), (50.0, 1.0)}
+    np.testing.assert_allclose(np.abs(out[:, 0]), 1.0, atol=1e-9)  # along the run's line
+    # the pixel grid and the tree (the fallback when two centres share a pixel) find the same ends
+    pixels = (np.round(pts[:, 1]).astype(np.int64), np.round(pts[:, 0]).astype(np.int64))
+    same = np.zeros(len(pts), dtype=np.int64)
+    for pix in (pixels, (same, same)):
+        idx2, _ = run_ends(pts, normals, pix)
+        assert sorted(idx2.tolist()) == sorted(idx.tolist())
+
+
+@pytest.mark.parametrize("x_end", [70.0, 70.25, 70.5, 70.75])
+def test_the_sub_pixel_end_follows_where_the_light_ends(x_end: float) -> None:
+    curve = extract_centres(ending_stripe(x_end), (5, 10, 110, 50))
+    last, end, direction = right_end(curve)
+    assert abs(float(direction[1])) < 0.05  # along the run, not the Hessian's turned axis at the tip
+    # the end sits bias_px (0.17) inside the lit edge; the last centre is a pixel's guess
+    assert end == pytest.approx(x_end - 0.17, abs=0.2)
+    # without subpixel_ends the centres are the same and no ends are marked
+    plain = extract_centres(ending_stripe(x_end), (5, 10, 110, 50), subpixel_ends=False)
+    assert plain.run_end_px is None
+    np.testing.assert_array_equal(plain.points_px, curve.points_px)
+    assert last == pytest.approx(float(plain.points_px[:, 0].max()))
+
+
+def test_the_sub_pixel_end_is_steadier_than_the_last_centre_under_speckle() -> None:
+    err_last, err_end = [], []
+    for k in range(24):
+        x_end = 70.0 + 0.25 * (k % 4)
+        last, end, _ = right_end(
+            extract_centres(ending_stripe(x_end, speckle_seed=100 + k, noise=1.0, seed=k), (5, 10, 110, 50))
+        )
+        err_last.append(last - x_end)
+        err_end.append(end - x_end)
+    rms_last = float(np.sqrt(np.mean(np.square(err_last))))
+    rms_end = float(np.sqrt(np.mean(np.square(err_end))))
+    assert rms_end < 0.75 * rms_last
+    assert rms_end < 0.5
+
+
+def test_a_glow_past_the_end_takes_the_half_level_crossing() -> None:
+    # translucent glue glows past the edge: the 20 % threshold runs on into it by a pixel and more
+    image = ending_stripe(70.0, tail=0.4, tail_px=3.0)
+    _, end, _ = right_end(extract_centres(image, (5, 10, 110, 50)))
+    assert end == pytest.approx(70.0 - 0.17, abs=0.9)
+    plain = extract_centres(image, (5, 10, 110, 50), subpixel_ends=False)
+    raw = image.astype(np.float32)
+    args = (raw, plain.points_px, plain.normal_px, 3.0, plain.noise_grey)
+    with_rule, _ = subpixel_run_ends(*args)
+    always_20, _ = subpixel_run_ends(*args, tail_blurs=1e9)
+    i = int(np.argmax(np.where(np.isfinite(with_rule[:, 0]), with_rule[:, 0], -np.inf)))
+    assert always_20[i, 0] > with_rule[i, 0] + 0.4
+
+
+def test_run_ends_in_the_cloud_lie_on_the_laser_plane_next_to_their_points(pair) -> None:  # type: ignore[no-untyped-def]
+    rig, w2l = synthetic_rig()
+    curve_l, curve_r = occluded_toe_pair(pair, 0.0)  # black glue's dark flank beside E in both images
+    cloud = triangulate_stripes(rig, curve_l, curve_r)
+    assert cloud.run_end_mm is not None and cloud.run_end_mm.shape == cloud.points_mm.shape
+    has = np.all(np.isfinite(cloud.run_end_mm), axis=1)
+    assert 2 <= int(np.sum(has)) < len(has) // 4  # a few run ends, not every point
+    world_end = transform_points(invert(w2l), cloud.run_end_mm[has])
+    assert float(np.max(np.abs(world_end[:, 1]))) < 0.02  # in the laser plane (world y = 0)
+    gap = np.linalg.norm(cloud.run_end_mm[has] - cloud.points_mm[has], axis=1)
+    assert float(np.max(gap)) < 0.3  # at most a few pixels from the point it ends
+    # both cameras end their substrate run at the dark flank's edge, beside the true toe E
+    toe_x = float(transform_points(invert(w2l), np.asarray(pair.truth["keypoints_cam_mm"]))[4, 0])
+    near_toe = np.abs(world_end[:, 0] - toe_x) < 0.15
+    sides = set(cloud.from_left[has][near_toe].tolist())
+    assert sides == {True, False}
+    assert float(np.max(np.abs(world_end[near_toe, 0] - toe_x))) < 0.1
