@@ -46,10 +46,22 @@ def make_transform(rotation: ArrayLike, translation_mm: ArrayLike) -> FloatArray
     return out
 
 
+def _as_matrix4(a2b: ArrayLike) -> FloatArray:
+    """A 4 x 4 float64 array; an array that already is one is used as it is (no conversion overhead: these
+    helpers run dozens of times per rendered pair)."""
+    if type(a2b) is np.ndarray and a2b.dtype == np.float64 and a2b.shape == (4, 4):
+        return a2b
+    return np.asarray(a2b, dtype=np.float64).reshape(4, 4)
+
+
+_EYE4 = np.eye(4)
+_EYE4.setflags(write=False)
+
+
 def invert(a2b: ArrayLike) -> FloatArray:
     """``a2b`` -> ``b2a`` for a rigid transform, without a general matrix inverse."""
-    m = np.asarray(a2b, dtype=np.float64).reshape(4, 4)
-    out = np.eye(4)
+    m = _as_matrix4(a2b)
+    out = _EYE4.copy()
     rt = m[:3, :3].T
     out[:3, :3] = rt
     out[:3, 3] = -rt @ m[:3, 3]
@@ -58,16 +70,19 @@ def invert(a2b: ArrayLike) -> FloatArray:
 
 def compose(*transforms: ArrayLike) -> FloatArray:
     """Chain transforms left to right as matrix products: ``compose(b2c, a2b) == a2c``."""
-    out = np.eye(4)
+    out: FloatArray = _EYE4
     for t in transforms:
-        out = out @ np.asarray(t, dtype=np.float64).reshape(4, 4)
-    return out
+        out = out @ _as_matrix4(t)
+    return out if transforms else _EYE4.copy()
 
 
 def transform_points(a2b: ArrayLike, points_a: ArrayLike) -> FloatArray:
     """Map N x 3 points from frame a to frame b."""
-    m = np.asarray(a2b, dtype=np.float64).reshape(4, 4)
-    p = np.asarray(points_a, dtype=np.float64).reshape(-1, 3)
+    m = _as_matrix4(a2b)
+    if type(points_a) is np.ndarray and points_a.dtype == np.float64 and points_a.ndim == 2:
+        p = points_a if points_a.shape[1] == 3 else points_a.reshape(-1, 3)
+    else:
+        p = np.asarray(points_a, dtype=np.float64).reshape(-1, 3)
     out: FloatArray = p @ m[:3, :3].T + m[:3, 3]
     return out
 
@@ -184,7 +199,22 @@ class PinholeCamera:
     def project(self, points_cam_mm: ArrayLike) -> FloatArray:
         """N x 3 points in this camera's frame (mm) -> N x 2 distorted pixel coordinates."""
         p = np.asarray(points_cam_mm, dtype=np.float64).reshape(-1, 3)
-        return self.normalized_to_pixels(p[:, :2] / p[:, 2:3])
+        # distort_normalized and normalized_to_pixels inlined, with the same operations in the same order
+        # (so the same bits), without their intermediate N x 2 arrays: the renderer projects small point
+        # sets dozens of times per pair, where the overhead is the cost
+        z = p[:, 2]
+        x = p[:, 0] / z
+        y = p[:, 1] / z
+        k1, k2, p1, p2, k3 = self.dist.tolist()
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        k = self.K
+        out = np.empty((len(p), 2))
+        out[:, 0] = k[0, 0] * xd + k[0, 1] * yd + k[0, 2]
+        out[:, 1] = k[1, 1] * yd + k[1, 2]
+        return out
 
     def undistort_points(self, pts_px: ArrayLike) -> FloatArray:
         """Distorted pixels -> ideal (distortion-free) pixels of the same camera matrix."""

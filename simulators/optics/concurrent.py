@@ -3,8 +3,9 @@
 A camera server is its own device with its own cores, so a trigger's pair may use two of them: the ambient
 scene of both cameras (OpenCV remaps, the compiled glue kernels: they release the GIL) runs on a worker
 while the calling thread casts the laser fan, lights the stripe and splats it into both cameras; the
-sensors' noise draws and the truth (key points) follow on the worker, the two sensors on the caller. About
-45 ms of CPU per thread for a random section, against 88 ms on one thread.
+sensors' noise draws run on the worker (each before its camera's ambient image), the two sensors and the
+truth (key points) on the caller, the left sensor first. About 23 ms of CPU per thread for a random
+section, against 46 ms on one thread.
 
 Every stage that draws random numbers has its own generator, spawned from one seed drawn from the caller's
 ``rng`` (after the exposure and light level, which are drawn exactly as the sequential render draws them),
@@ -169,29 +170,26 @@ def render_pair_concurrent(
         right = right_done.result()
         return assemble_pair(world, cam2base, rig, None, None, left, right, exposure, level)
 
-    # worker: both ambient images, both sensors' noise draws, the truth; caller: the fan, the stripe
-    # light, both stripes, both sensors (the worker's tasks run in this order: one worker thread)
-    amb_left = pool.submit(ambient, "left")
-    amb_right = pool.submit(ambient, "right")
+    # worker: the left noise draw and ambient image, then the right ones; caller: the fan, the stripe
+    # light, both stripes, the left sensor (its inputs are ready first), the truth, then the right sensor
+    # (whose ambient image the worker finishes last). The worker's tasks run in this order (one worker
+    # thread); the two lanes take about the same CPU time and the caller waits for the worker only at the
+    # very end.
     noise: dict[str, Future[NDArray[np.uint16]] | None] = {"left": None, "right": None}
-    if draws_noise_first(eff):
-        for side in ("right", "left"):
+    amb: dict[str, Future[tuple[Any, Any]]] = {}
+    for side in SIDES:
+        if draws_noise_first(eff):
             w, h = (rig.left if side == "left" else rig.right).image_size_px
-            shape = (h, w)
-            noise[side] = pool.submit(uniform_u16, streams.get("sensor", side), shape)
+            noise[side] = pool.submit(uniform_u16, streams.get("sensor", side), (h, w))
+        amb[side] = pool.submit(ambient, side)
     stripe = sample_stripe(world, cam2base, rig)
-
-    def truth() -> tuple[Any, Any]:
-        section = section_truth(world, cam2base, rig, stripe)
-        return section, section_visibility(world, cam2base, rig, section)
-
-    truth_done = pool.submit(truth)
     light = light_samples(world, cam2base, rig, stripe, eff)
     stripes = {
         side: stripe_image(world, cam2base, rig, side, light, eff, exposure, streams.get("stripe", side))
         for side in SIDES
     }
-    right = finish("right", amb_right.result(), stripes["right"], noise["right"])
-    left = finish("left", amb_left.result(), stripes["left"], noise["left"])
-    section, visibility = truth_done.result()
+    left = finish("left", amb["left"].result(), stripes["left"], noise["left"])
+    section = section_truth(world, cam2base, rig, stripe)
+    visibility = section_visibility(world, cam2base, rig, section)
+    right = finish("right", amb["right"].result(), stripes["right"], noise["right"])
     return assemble_pair(world, cam2base, rig, section, visibility, left, right, exposure, level)

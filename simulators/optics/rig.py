@@ -133,14 +133,26 @@ class Rig:
     cam_r2head: FloatArray
     head2tcp: FloatArray
 
+    @functools.cached_property
+    def _fixed_transforms(self) -> dict[str, FloatArray]:
+        """The rig's fixed transforms, computed once: the renderer asks for them dozens of times a pair.
+        Read-only; the properties hand out copies."""
+        out = {
+            "laser2cam": invert(self.cam2head),
+            "cam2cam_r": compose(invert(self.cam_r2head), self.cam2head),
+        }
+        for m in out.values():
+            m.setflags(write=False)
+        return out
+
     @property
     def laser2cam(self) -> FloatArray:
         """Laser (= head) frame -> left camera frame."""
-        return invert(self.cam2head)
+        return self._fixed_transforms["laser2cam"].copy()
 
     @property
     def cam2cam_r(self) -> FloatArray:
-        return compose(invert(self.cam_r2head), self.cam2head)
+        return self._fixed_transforms["cam2cam_r"].copy()
 
     @property
     def cam2tcp(self) -> FloatArray:

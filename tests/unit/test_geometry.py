@@ -30,7 +30,7 @@ translations = arrays(np.float64, 3, elements=finite)
 @st.composite
 def rotvecs(draw: st.DrawFn) -> np.ndarray:
     axis = draw(arrays(np.float64, 3, elements=st.floats(-1.0, 1.0)))
-    norm = np.linalg.norm(axis)
+    norm = float(np.linalg.norm(axis))
     if norm < 1e-3:
         axis, norm = np.array([0.0, 0.0, 1.0]), 1.0
     angle = draw(st.floats(0.0, np.pi - 1e-3))
@@ -128,7 +128,7 @@ def test_contains_uses_pixel_centre_convention() -> None:
     cam = PinholeCamera(
         np.array([[1000.0, 0, 639.5], [0, 1000.0, 511.5], [0, 0, 1]]), np.zeros(5), (1280, 1024)
     )
-    inside = cam.contains([[0, 0], [1279, 1023], [-0.5, -0.5], [-0.6, 10], [10, 1023.6]])
+    inside = cam.contains(np.array([[0, 0], [1279, 1023], [-0.5, -0.5], [-0.6, 10], [10, 1023.6]]))
     assert inside.tolist() == [True, True, True, False, False]
 
 
@@ -233,3 +233,71 @@ def test_make_transform_accepts_matrix_or_rotation_vector() -> None:
     b = make_transform(a[:3, :3], [1, 2, 3])
     np.testing.assert_allclose(a, b, atol=1e-12)
     np.testing.assert_allclose(transform_points(a, [[1, 0, 0]]), [[1, 3, 3]], atol=1e-12)
+
+
+# --- the fast paths give the straightforward formulas' bits ------------------------------------------------
+
+
+def _random_transform(rng: np.random.Generator) -> np.ndarray:
+    return make_transform(rng.normal(0.0, 1.5, 3), rng.normal(0.0, 300.0, 3))
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal shape, dtype and bytes (so -0.0 differs from 0.0, and NaNs must match bit for bit)."""
+    a, b = np.ascontiguousarray(a), np.ascontiguousarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+def test_transform_helpers_are_bit_identical_to_plain_numpy() -> None:
+    rng = np.random.default_rng(20261213)
+    for _ in range(300):
+        a, b, c = (_random_transform(rng) for _ in range(3))
+        pts = rng.normal(0.0, 200.0, (int(rng.integers(1, 40)), 3))
+        ref_inv = np.eye(4)
+        ref_inv[:3, :3] = a[:3, :3].T
+        ref_inv[:3, 3] = -a[:3, :3].T @ a[:3, 3]
+        assert _same_bits(invert(a), ref_inv)
+        assert _same_bits(compose(a), np.eye(4) @ a)
+        assert _same_bits(compose(a, b, c), ((np.eye(4) @ a) @ b) @ c)
+        assert _same_bits(transform_points(a, pts), pts @ a[:3, :3].T + a[:3, 3])
+        # other input types take the conversion path, to the same values
+        assert _same_bits(invert(a.tolist()), ref_inv)
+        assert _same_bits(compose(a.astype(np.float32), b), (np.eye(4) @ a.astype(np.float32)) @ b)
+        assert _same_bits(transform_points(a.ravel(), pts.ravel().tolist()), transform_points(a, pts))
+        assert _same_bits(transform_points(a, pts[0]), transform_points(a, pts[:1]))
+
+
+def test_compose_and_invert_return_fresh_writable_arrays() -> None:
+    a = make_transform([0.1, 0.2, 0.3], [1.0, 2.0, 3.0])
+    for out in (compose(), compose(a), invert(a)):
+        out[0, 3] += 1.0  # must not raise, nor change the identity the helpers start from
+    assert _same_bits(compose(), np.eye(4))
+    assert _same_bits(invert(np.eye(4)), np.eye(4))
+
+
+def _plain_projection(cam: PinholeCamera, p: np.ndarray) -> np.ndarray:
+    """The pinhole model with OpenCV distortion written out directly (reference for ``project``)."""
+    k1, k2, p1, p2, k3 = cam.dist
+    x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    k = cam.K
+    return np.column_stack([k[0, 0] * xd + k[0, 1] * yd + k[0, 2], k[1, 1] * yd + k[1, 2]])
+
+
+def test_project_is_bit_identical_to_the_plain_formula_and_the_two_step_path() -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        k = np.array(
+            [[rng.uniform(500, 4000), rng.normal(0, 2), rng.uniform(300, 900)], [0, 0, 0], [0, 0, 1]]
+        )
+        k[1, 1], k[1, 2] = k[0, 0] * rng.uniform(0.98, 1.02), rng.uniform(200, 700)
+        cam = PinholeCamera(k, rng.normal(0.0, [0.2, 0.2, 1e-3, 1e-3, 0.05]))
+        p = rng.normal(0.0, 60.0, (int(rng.integers(1, 50)), 3))
+        p[:, 2] = rng.uniform(50.0, 400.0, len(p))
+        ours = cam.project(p)
+        assert _same_bits(ours, _plain_projection(cam, p))
+        assert _same_bits(ours, cam.normalized_to_pixels(p[:, :2] / p[:, 2:3]))
+    assert cam.project(np.zeros((0, 3))).shape == (0, 2)

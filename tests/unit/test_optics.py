@@ -212,3 +212,15 @@ def test_write_dataset_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
     assert st.rig.baseline_mm == pytest.approx(default_rig().stereo_rig.baseline_mm, abs=1e-9)
     truth = json.loads((out / "0001.json").read_text())
     assert tuple(truth) == TRUTH_KEYS
+
+
+def test_rig_fixed_transforms_are_computed_once_and_handed_out_as_copies() -> None:
+    from station.geometry import invert
+
+    rig = default_rig()
+    first = rig.laser2cam
+    first[0, 3] += 5.0  # a caller's edit must not reach the rig's cached value
+    assert rig.laser2cam.tobytes() == invert(rig.cam2head).tobytes()
+    assert rig.cam2cam_r.tobytes() == compose(invert(rig.cam_r2head), rig.cam2head).tobytes()
+    assert rig.cam2cam_r is not rig.cam2cam_r
+    assert rig.cam2cam_r.flags.writeable
