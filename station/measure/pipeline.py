@@ -18,6 +18,7 @@ or whose size differs from the calibration's is an ``InputError`` that says what
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -27,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from station.errors import InputError
-from station.geometry import FloatArray, StereoRig
+from station.geometry import FloatArray, PinholeCamera, StereoRig
 from station.measure.bead import D, E, bead_centre_mm, bead_height_mm, bead_width_mm, cross_section_area_mm2
 from station.measure.refine import RefineResult, RefineSettings, refine_keypoints
 from station.measure.stripe import (
@@ -48,6 +49,13 @@ METHODS = ("ours", "refined", "cascade")
 # The right camera sees the bead at nearly the left camera's scale (same lens, similar depth): its stereo
 # search scans only the pyramid levels whose P-Net window is within this factor of the left box's side.
 STEREO_WINDOW_RATIO = 2.0
+
+# The axes' closest-approach depth per rig pose (R, T bytes): a function of R and T alone.
+_CONVERGENCE_MM: dict[tuple[bytes, bytes], float] = {}
+
+# One rig object per distinct rig value: the stages key their per-rig work on the object (the distortion-free
+# twin, stripe.ideal_rig, ~0.1 ms to build), and a bench brings a new, equal calibration with every pair.
+_RIGS: dict[tuple[Any, ...], StereoRig] = {}
 
 
 class StereoCalibration(Protocol):
@@ -209,6 +217,31 @@ def check_size(image: NDArray[np.uint8], calibration: StereoCalibration, name: s
 # ------------------------------------------------------------------------------------------- helpers
 
 
+def _shared_rig(rig: StereoRig) -> StereoRig:
+    """The first rig seen with exactly this rig's values (cameras' K, distortion and image size, R, T; bit
+    for bit), so equal calibrations share the stages' per-rig caches; the rig itself for subclasses, whose
+    fields this key would not cover."""
+    cams = (rig.left, rig.right)
+    if type(rig) is not StereoRig or any(type(c) is not PinholeCamera for c in cams):
+        return rig
+    key = (
+        *((c.K.tobytes(), c.dist.tobytes(), c.image_size_px) for c in cams),
+        rig.R.tobytes(),
+        rig.T.tobytes(),
+    )
+    hit = _RIGS.get(key)
+    if hit is None:
+        if len(_RIGS) >= 16:
+            _RIGS.clear()
+        hit = _RIGS[key] = rig
+    return hit
+
+
+def _median_nan(values: FloatArray) -> float:
+    """``float(np.median(values))`` (NaN if any value is NaN) by one partition (a few values per pair)."""
+    return math.nan if bool(np.isnan(values).any()) else median_f64(values)
+
+
 def _best(dets: Sequence[DetectionLike], min_score: float) -> DetectionLike | None:
     """The highest-scoring detection; framed by O-Net's regressed box where the cascade reports one.
 
@@ -295,7 +328,7 @@ class BeadMeasurer:
         settings: PipelineSettings | None = None,
     ) -> None:
         self.calibration = calibration
-        self.rig: StereoRig = calibration.rig
+        self.rig: StereoRig = _shared_rig(calibration.rig)
         self.detector = detector
         self.settings = settings or PipelineSettings()
         self._convergence_cache_mm: float | None = None
@@ -373,7 +406,7 @@ class BeadMeasurer:
                 )
                 assert ref.left_und_px is not None and ref.right_und_px is not None
                 assert ref.initial_epipolar_px is not None
-                raw_disagreement = float(np.median(ref.initial_epipolar_px[:, 1]))
+                raw_disagreement = _median_nan(ref.initial_epipolar_px[:, 1])
                 kp_paper_mm = ideal_rig(self.rig).triangulate(ref.left_und_px, ref.right_und_px)
                 pix_l, pix_r = ref.left_px, ref.right_px
                 result.refine_iterations, result.refine_converged = ref.iterations, ref.converged
@@ -397,7 +430,9 @@ class BeadMeasurer:
         curve_l = extract_centres(left, _roi(det_l.box_px, axis_l, *margins), axis=axis_l)
         curve_r = extract_centres(right, _roi(det_r.box_px, axis_r, *margins), axis=axis_r)
         clock.lap("stripe")
-        flags += self._stripe_flags(curve_l, curve_r)
+        # each a median or mean over the centres: taken once, for the flags and the quality
+        contrast = min(curve_l.median_contrast, curve_r.median_contrast)
+        flags += self._stripe_flags(curve_l, curve_r, contrast)
         cloud = triangulate_stripes(
             self.rig, curve_l, curve_r, plane_tol_mm=cfg.toes.plane_tol_mm, mono_agree_px=cfg.mono_agree_px
         )
@@ -429,7 +464,7 @@ class BeadMeasurer:
         flags += self._coverage_flags(cloud)
         kp_mm = section.keypoints_mm
         pix_l, pix_r = project_px(self.rig, kp_mm)
-        quality = self._quality(section, cloud, curve_l, curve_r)
+        quality = self._quality(section, cloud, contrast)
         return self._finish(result, kp_mm, pix_l, pix_r, section, flags, score, clock, quality)
 
     # ---------------------------------------------------------------------------------------- pieces
@@ -463,10 +498,10 @@ class BeadMeasurer:
                         return found
         return _best(self.detector.detect(right), cfg.min_score)
 
-    def _stripe_flags(self, curve_l: StripeCurve, curve_r: StripeCurve) -> list[str]:
+    def _stripe_flags(self, curve_l: StripeCurve, curve_r: StripeCurve, contrast: float) -> list[str]:
+        """``contrast``: the lower of the two curves' median contrasts."""
         cfg = self.settings
         flags = []
-        contrast = min(curve_l.median_contrast, curve_r.median_contrast)
         if 0 < contrast < cfg.low_contrast_grey:
             flags.append("low_contrast")
         if max(curve_l.saturated_fraction, curve_r.saturated_fraction) > cfg.saturated_fraction:
@@ -502,10 +537,19 @@ class BeadMeasurer:
 
     def _convergence_mm(self) -> float:
         """Depth (left camera z) where the two optical axes pass closest: the rig's working distance
-        (computed once per measurer: it is the rig's)."""
+        (computed once per measurer, and once per rig pose: a bench brings a new calibration object, with
+        the same R and T, with every pair)."""
         cached = self._convergence_cache_mm
         if cached is None:
-            cached = self._convergence_cache_mm = self._axes_closest_mm()
+            rig = self.rig
+            key = (rig.R.tobytes(), rig.T.tobytes())
+            cached = _CONVERGENCE_MM.get(key)
+            if cached is None:
+                cached = self._axes_closest_mm()
+                if len(_CONVERGENCE_MM) >= 16:
+                    _CONVERGENCE_MM.clear()
+                _CONVERGENCE_MM[key] = cached
+            self._convergence_cache_mm = cached
         return cached
 
     def _axes_closest_mm(self) -> float:
@@ -537,12 +581,13 @@ class BeadMeasurer:
         return flags
 
     @staticmethod
-    def _quality(section: Section, cloud: StripeCloud, curve_l: StripeCurve, curve_r: StripeCurve) -> float:
-        """In [0, 1]: how much of the stripe was matched, how well it fits one laser plane and a substrate."""
+    def _quality(section: Section, cloud: StripeCloud, median_contrast: float) -> float:
+        """In [0, 1]: how much of the stripe was matched, how well it fits one laser plane and a substrate
+        (``median_contrast``: the lower of the two curves')."""
         coverage = min(1.0, 0.5 * (cloud.coverage_left + cloud.coverage_right) / 0.8)
         plane = float(np.exp(-section.plane_rms_mm / 0.03))
         noise = float(np.exp(-section.noise_mm / 0.03))
-        contrast = min(1.0, min(curve_l.median_contrast, curve_r.median_contrast) / 40.0)
+        contrast = min(1.0, median_contrast / 40.0)
         return float(coverage * plane * noise * (0.5 + 0.5 * contrast) * section.inlier_fraction)
 
     def _finish(
@@ -586,7 +631,7 @@ class BeadMeasurer:
         result.keypoints_left_px, result.keypoints_right_px = pix_l, pix_r
         result.profile_mm = profile
         result.flags = sorted(set(flags))
-        result.confidence = float(np.clip(score * quality * penalty, 0.0, 1.0))
+        result.confidence = min(max(float(score * quality * penalty), 0.0), 1.0)  # NaN stays NaN, as np.clip
         if result.confidence < self.settings.min_confidence:
             # Too little agrees (one image, unmatched stripe, an unseen apex...): a section measured from
             # that is more likely wrong than right, so it is reported as not measured, with its reasons.

@@ -185,23 +185,31 @@ class LocalUndistortion:
     def __init__(self, cam: PinholeCamera, base_px: FloatArray, step_px: float = 1.0) -> None:
         base = np.asarray(base_px, dtype=np.float64).reshape(-1, 2)
         n = len(base)
-        probe = np.vstack([base, base + np.array([step_px, 0.0]), base + np.array([0.0, step_px])])
-        und = undistort_px(cam, probe)
+        probe = np.concatenate([base, base + np.array([step_px, 0.0]), base + np.array([0.0, step_px])])
+        und = undistort_px(cam, probe).tolist()
+        # The 2 x 2 Jacobians and their inverses per point as plain floats (the same IEEE operations as
+        # the array form; a few points cost less this way), kept as lists for the loop and as arrays.
+        jac: list[list[list[float]]] = []
+        for (ux, uy), (ax, ay), (bx, by) in zip(und[:n], und[n : 2 * n], und[2 * n :], strict=True):
+            jac.append(
+                [[(ax - ux) / step_px, (bx - ux) / step_px], [(ay - uy) / step_px, (by - uy) / step_px]]
+            )
+        dets = [j[0][0] * j[1][1] - j[0][1] * j[1][0] for j in jac]
         self.base_px = base
-        self.base_und = und[:n]
-        jac = np.empty((n, 2, 2))
-        jac[:, :, 0] = (und[n : 2 * n] - und[:n]) / step_px
-        jac[:, :, 1] = (und[2 * n :] - und[:n]) / step_px
-        self.jac: FloatArray = jac
+        self.base_und: FloatArray = np.array(und[:n], dtype=np.float64).reshape(n, 2)
+        self.base_und_list: list[list[float]] = und[:n]
+        self.jac_list = jac
+        self.jac: FloatArray = np.array(jac, dtype=np.float64).reshape(n, 2, 2)
         self.jac_inv: FloatArray
-        det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
-        if np.all(np.isfinite(det) & (det != 0.0)):  # the 2 x 2 inverses in closed form
-            inv = np.empty_like(jac)
-            inv[:, 0, 0], inv[:, 1, 1] = jac[:, 1, 1] / det, jac[:, 0, 0] / det
-            inv[:, 0, 1], inv[:, 1, 0] = -jac[:, 0, 1] / det, -jac[:, 1, 0] / det
-            self.jac_inv = inv
+        if all(math.isfinite(d) and d != 0.0 for d in dets):  # the 2 x 2 inverses in closed form
+            self.jac_inv_list = [
+                [[j[1][1] / d, -j[0][1] / d], [-j[1][0] / d, j[0][0] / d]]
+                for j, d in zip(jac, dets, strict=True)
+            ]
+            self.jac_inv = np.array(self.jac_inv_list, dtype=np.float64).reshape(n, 2, 2)
         else:
-            self.jac_inv = np.asarray(np.linalg.inv(jac), dtype=np.float64)
+            self.jac_inv = np.asarray(np.linalg.inv(self.jac), dtype=np.float64)
+            self.jac_inv_list = self.jac_inv.tolist()
 
     def to_undistorted(self, px: FloatArray) -> FloatArray:
         out: FloatArray = self.base_und + np.einsum("nij,nj->ni", self.jac, px - self.base_px)
@@ -264,20 +272,19 @@ class _Side:
         self,
         local: LocalUndistortion,
         fund: FloatArray,
-        bounds: tuple[FloatArray, FloatArray],
+        bounds: tuple[list[Point], list[Point]],
         centroider: BlockCentroids,
         across: Point,
     ) -> None:
         self.local = local
         self.fund = fund.tolist()
-        self.k0: list[Point] = [(x, y) for x, y in local.base_und.tolist()]
+        self.k0: list[Point] = [(x, y) for x, y in local.base_und_list]
         self.und = list(self.k0)
         self.px: list[Point] = [(x, y) for x, y in local.base_px.tolist()]
-        self.lo: list[Point] = [(x, y) for x, y in bounds[0].tolist()]
-        self.hi: list[Point] = [(x, y) for x, y in bounds[1].tolist()]
+        self.lo, self.hi = bounds
         self.base_px, self.base_und = list(self.px), list(self.k0)
-        self.jac = local.jac.tolist()
-        self.jac_inv = local.jac_inv.tolist()
+        self.jac = local.jac_list
+        self.jac_inv = local.jac_inv_list
         self.centroider = centroider
         self.across = across
         self.lines: list[Line] | None = None  # from the other side's current points
@@ -376,6 +383,55 @@ def _general_points(side: _Side, other: _Side, cfg: RefineSettings, sigma_epipol
     return out
 
 
+def _search_box(local: LocalUndistortion, cam: PinholeCamera, h_l: float) -> tuple[list[Point], list[Point]]:
+    """Per point the box |K - K0|_inf <= H_l within the image (undistorted pixels), as plain floats: the
+    array form ``lo = max(K0 - H_l, -0.5)``, ``hi = max(min(K0 + H_l, size - 0.5), lo)`` with NaN kept."""
+    w, h = cam.image_size_px
+    x_max, y_max = w - 0.5, h - 0.5
+    lo: list[Point] = []
+    hi: list[Point] = []
+    for x, y in local.base_und_list:
+        lx, ly = _nan_max(x - h_l, -0.5), _nan_max(y - h_l, -0.5)
+        lo.append((lx, ly))
+        hi.append((_nan_max(_nan_min(x + h_l, x_max), lx), _nan_max(_nan_min(y + h_l, y_max), ly)))
+    return lo, hi
+
+
+def _nan_max(a: float, b: float) -> float:
+    """``np.maximum`` of two floats: NaN if either is."""
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
+
+
+def _nan_min(a: float, b: float) -> float:
+    """``np.minimum`` of two floats: NaN if either is."""
+    if a != a or b != b:
+        return math.nan
+    return a if a <= b else b
+
+
+def across_of(axis: str) -> Point:
+    """The unit direction across the stripe (the block's H_l axis) for a stripe along ``axis``."""
+    return (0.0, 1.0) if axis == "columns" else (1.0, 0.0)
+
+
+def _max_or_nan(values: list[float]) -> float:
+    """``float(np.max(values))`` of a non-empty list: NaN if any value is NaN (as NumPy propagates it)."""
+    top = max(values)
+    return math.nan if any(v != v for v in values) else top
+
+
+def _max_finite(values: list[float]) -> float:
+    """``float(np.nanmax(values, initial=0.0))``: the largest value that is not NaN, at least 0."""
+    return max([0.0, *(v for v in values if v == v)])
+
+
+def _pairs_array(left: list[float], right: list[float]) -> FloatArray:
+    """n x 2 array of a left and a right per-point list (the result's layout)."""
+    return np.array(list(zip(left, right, strict=True)), dtype=np.float64).reshape(-1, 2)
+
+
 def refine_keypoints(
     left_image: NDArray[np.uint8],
     right_image: NDArray[np.uint8],
@@ -414,11 +470,8 @@ def refine_keypoints(
         cams, cnn, (f_lr.T, f_lr), (left_image, right_image), (axis_left, axis_right), strict=True
     ):
         local = LocalUndistortion(cam, base)
-        w, h = cam.image_size_px
-        lo = np.maximum(local.base_und - h_l, [-0.5, -0.5])
-        hi = np.maximum(np.minimum(local.base_und + h_l, [w - 0.5, h - 0.5]), lo)
-        across = (0.0, 1.0) if axis == "columns" else (1.0, 0.0)
-        sides.append(_Side(local, fund, (lo, hi), BlockCentroids(image, h_l, axis=axis), across))
+        box = _search_box(local, cam, h_l)
+        sides.append(_Side(local, fund, box, BlockCentroids(image, h_l, axis=axis), across_of(axis)))
     left, right = sides
     solve = _weighted_points if cfg.formulation == "weighted" else _general_points
     on_stripe = np.ones(n_points, dtype=bool)
@@ -431,23 +484,25 @@ def refine_keypoints(
         other.lines = None
         return moved
 
-    def epipolar_distances() -> FloatArray:
-        return np.column_stack([left.epipolar(right), right.epipolar(left)]).reshape(n_points, 2)
-
+    # The loop's distances stay plain floats (five points a side); arrays are made once, for the result.
     iterations = 0
     converged = False
-    initial_epi = epipolar_distances()
-    epi, cen = initial_epi, np.full((n_points, 2), np.nan)
+    epi_l, epi_r = left.epipolar(right), right.epipolar(left)
+    initial_epi = _pairs_array(epi_l, epi_r)
+    cen_l: list[float] = [math.nan] * n_points
+    cen_r: list[float] = list(cen_l)
     for iterations in range(1, cfg.max_iterations + 1):  # noqa: B007 - the count is reported
         moved = max(refine_side(left, right), refine_side(right, left))
-        epi = epipolar_distances()
-        cen = np.column_stack([left.centroid_offsets(), right.centroid_offsets()]).reshape(n_points, 2)
-        worst = max(float(np.max(epi)), float(np.nanmax(cen, initial=0.0)))
+        epi_l, epi_r = left.epipolar(right), right.epipolar(left)
+        cen_l, cen_r = left.centroid_offsets(), right.centroid_offsets()
+        worst = max(_max_or_nan(epi_l + epi_r), _max_finite(cen_l + cen_r))
         if worst < stop_px:
             converged = True
             break
         if moved < cfg.move_tol_px:
             break
+    epi = _pairs_array(epi_l, epi_r)  # max_iterations >= 1: the loop ran
+    cen = _pairs_array(cen_l, cen_r)
     und_l, und_r = np.array(left.und).reshape(-1, 2), np.array(right.und).reshape(-1, 2)
     return RefineResult(
         np.array(left.px).reshape(-1, 2),

@@ -51,6 +51,8 @@ def test_ours_measures_the_known_bead(pairs) -> None:  # type: ignore[no-untyped
         assert res.area_mm2 is not None and abs(res.area_mm2 - t["area_mm2"]) < 0.05 * t["area_mm2"]
         assert 0.0 < res.confidence <= 1.0
         # the reported key points are consistent: projecting the 3D points gives the 2D ones
+        assert res.keypoints_cam_mm is not None
+        assert res.keypoints_left_px is not None and res.keypoints_right_px is not None
         pl, pr = pair.stereo.rig.project(res.keypoints_cam_mm)
         np.testing.assert_allclose(pl, res.keypoints_left_px, atol=1e-6)
         np.testing.assert_allclose(pr, res.keypoints_right_px, atol=1e-6)
@@ -59,7 +61,7 @@ def test_ours_measures_the_known_bead(pairs) -> None:  # type: ignore[no-untyped
 
 
 def test_refinement_improves_on_the_raw_cascade(pairs) -> None:  # type: ignore[no-untyped-def]
-    errs = {"cascade": [], "refined": []}
+    errs: dict[str, list[float]] = {"cascade": [], "refined": []}
     for seed in range(3):
         for pair in pairs:
             truth_mm = np.asarray(pair.truth["keypoints_cam_mm"])
@@ -206,3 +208,71 @@ def test_a_section_below_the_confidence_floor_is_not_measured(pairs) -> None:  #
     assert not res.detected and "low_confidence" in res.flags
     assert res.width_mm is None and res.keypoints_cam_mm is None
     assert res.detections["rejected"]["width_mm"] == pytest.approx(ok.width_mm)
+
+
+@pytest.mark.parametrize(
+    "values", [[0.3, 0.1, 0.2, 4.0, 0.25], [1.0, 2.0], [0.5, np.nan, 0.1], [np.inf, 1.0, 2.0]]
+)
+def test_median_of_the_cascade_disagreements_is_numpys(values: list[float]) -> None:
+    from station.measure.pipeline import _median_nan
+
+    expected = float(np.median(values))
+    got = _median_nan(np.array(values))
+    assert got == expected or (np.isnan(got) and np.isnan(expected))
+
+
+def test_the_working_depth_is_shared_by_equal_rig_poses_only(pairs) -> None:  # type: ignore[no-untyped-def]
+    """A new calibration object with the same R and T (the bench brings one per pair) reuses the depth; a
+    different pose computes its own."""
+    import copy
+    import dataclasses
+
+    from station.measure import pipeline
+
+    calib = pairs[0].stereo
+    pipeline._CONVERGENCE_MM.clear()
+    first = BeadMeasurer(calib, primed(pairs[0]))._convergence_mm()
+    assert len(pipeline._CONVERGENCE_MM) == 1
+    again = BeadMeasurer(copy.deepcopy(calib), primed(pairs[0]))._convergence_mm()
+    assert again == first and len(pipeline._CONVERGENCE_MM) == 1
+    rig = calib.rig
+    moved = dataclasses.replace(rig, T=rig.T + np.array([0.0, 0.0, 30.0]))
+
+    class Moved:
+        rig = moved
+        rms_px = calib.rms_px
+        image_size_px = calib.image_size_px
+
+    other = BeadMeasurer(Moved(), primed(pairs[0]))._convergence_mm()
+    assert len(pipeline._CONVERGENCE_MM) == 2
+    assert other == BeadMeasurer(Moved(), primed(pairs[0]))._axes_closest_mm()
+
+
+def test_equal_calibrations_share_one_rig_object(pairs) -> None:  # type: ignore[no-untyped-def]
+    """Bit-equal rigs map to the first one seen (the stages' per-rig caches are keyed on the object); a rig
+    that differs anywhere, or a subclass, is kept as it is."""
+    import copy
+    import dataclasses
+
+    from station.geometry import StereoRig
+    from station.measure import pipeline
+    from station.measure.pipeline import _shared_rig
+
+    pipeline._RIGS.clear()
+    rig = pairs[0].stereo.rig
+    twin = copy.deepcopy(rig)
+    assert twin is not rig and _shared_rig(rig) is _shared_rig(twin)
+    first = _shared_rig(rig)
+    focal = rig.left.K.copy()
+    focal[0, 0] += 1e-9
+    other_cam = dataclasses.replace(rig, left=dataclasses.replace(rig.left, K=focal))
+    assert _shared_rig(other_cam) is other_cam
+    other_pose = dataclasses.replace(rig, T=rig.T + np.array([0.0, 0.0, 1e-9]))
+    assert _shared_rig(other_pose) is other_pose
+
+    class Special(StereoRig):
+        pass
+
+    special = Special(rig.left, rig.right, rig.R, rig.T)
+    assert _shared_rig(special) is special
+    assert BeadMeasurer(copy.deepcopy(pairs[0].stereo), primed(pairs[0])).rig is first

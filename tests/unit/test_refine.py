@@ -258,3 +258,48 @@ def test_the_loop_equals_its_plain_array_form(synthetic, half_height_px: int) ->
     assert res.iterations == iterations
     np.testing.assert_allclose(res.left_px, ref_l, atol=1e-7)
     np.testing.assert_allclose(res.right_px, ref_r, atol=1e-7)
+
+
+def test_local_undistortion_keeps_the_array_form() -> None:
+    """The plain-float Jacobians are the array arithmetic's: finite differences and closed-form inverses."""
+    from station.measure.stripe import undistort_px
+
+    cam = render_synthetic(3, half_length_mm=4.0).stereo.rig.right
+    base = np.array([[12.0, 30.0], [640.0, 512.0], [1200.0, 1000.0]])
+    lu = LocalUndistortion(cam, base, step_px=0.5)
+    n = len(base)
+    und = undistort_px(cam, np.vstack([base, base + np.array([0.5, 0.0]), base + np.array([0.0, 0.5])]))
+    jac = np.stack([(und[n : 2 * n] - und[:n]) / 0.5, (und[2 * n :] - und[:n]) / 0.5], axis=2)
+    np.testing.assert_array_equal(lu.base_und, und[:n])
+    np.testing.assert_array_equal(lu.jac, jac)
+    np.testing.assert_allclose(lu.jac_inv, np.linalg.inv(jac), rtol=1e-12)
+    assert lu.jac_list == lu.jac.tolist() and lu.jac_inv_list == lu.jac_inv.tolist()
+
+
+def test_search_box_is_the_array_form_with_nan_kept() -> None:
+    from station.measure.refine import _search_box
+
+    cam = render_synthetic(3, half_length_mm=4.0).stereo.rig.left
+    w, h = cam.image_size_px
+    base = np.array([[3.0, 4.0], [w - 2.0, h - 1.0], [640.0, 512.0], [np.nan, 100.0]])
+    lu = LocalUndistortion(cam, base)
+    lo, hi = _search_box(lu, cam, 8)
+    with np.errstate(invalid="ignore"):
+        lo_a = np.maximum(lu.base_und - 8, [-0.5, -0.5])
+        hi_a = np.maximum(np.minimum(lu.base_und + 8, [w - 0.5, h - 0.5]), lo_a)
+    np.testing.assert_array_equal(np.array(lo), lo_a)
+    np.testing.assert_array_equal(np.array(hi), hi_a)
+    assert np.isnan(lo[3][0]) and np.isnan(hi[3][0])
+
+
+@pytest.mark.parametrize(
+    "values",
+    [[0.1, 3.0, 2.0], [np.nan, 1.0], [1.0, np.nan], [np.inf, 1.0], [np.nan, np.nan], [0.0]],
+)
+def test_loop_maxima_are_numpys(values: list[float]) -> None:
+    from station.measure.refine import _max_finite, _max_or_nan
+
+    expected = float(np.max(values))
+    got = _max_or_nan(list(values))
+    assert got == expected or (np.isnan(got) and np.isnan(expected))
+    assert _max_finite(list(values)) == float(np.nanmax(np.array(values), initial=0.0))
