@@ -118,10 +118,9 @@ class PipelineSettings:
     min_confidence: float = 0.1  # below this a section is reported as not measured ("low_confidence")
     stereo_search: bool = True  # right image: search only the left box's epipolar band (whole image if none)
     # ... and first with R-Net / O-Net alone on squares of the left box's size at the stripe there (the
-    # detector's ``detect_near``; the band search on a miss). Off: about 2 ms less per pair and fewer
-    # misses on the accuracy bench, but other right boxes, and the per-glue errors then move either way
-    # by a few per cent (width MAE +3 % on blue glue, 300 sections)
-    stereo_near: bool = False
+    # detector's ``detect_near``; the band search on a miss). With the 13 December models: MT 22.7 ->
+    # 21.3 ms, misses 9 -> 8, every per-glue MAE within 2 % either way (300 sections, seed 20261213)
+    stereo_near: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -444,6 +443,8 @@ class BeadMeasurer:
                 cloud.points_mm,
                 initial_keypoints_mm=kp_paper_mm,
                 settings=toe_cfg,
+                from_left=cloud.from_left,  # a gap toe from each camera's own sub-pixel stripe end
+                run_end_mm=cloud.run_end_mm,
             )
         clock.lap("section")
         unreliable = section is not None and any(

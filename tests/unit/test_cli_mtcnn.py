@@ -17,7 +17,7 @@ import torch
 
 from station.cli import main
 from station.measure import mtcnn
-from station.measure.mtcnn import Cascade, default_model_dir
+from station.measure.mtcnn import Cascade, default_model_dir, read_settings
 from station.train.export import export_cascade
 from station.train.face_weights import load_face_net
 from station.train.samples import iou
@@ -142,7 +142,7 @@ def test_eval_reports_recall_precision_per_point_errors_and_time(
     for stats in doc["keypoint_error_px"].values():
         assert 0.0 <= stats["median_px"] <= stats["p95_px"] <= stats["max_px"]
     assert doc["time_per_image_ms"]["median"] > 0.0 and doc["cpu_time_per_image_ms"]["median"] > 0.0
-    assert doc["thresholds"] == [0.6, 0.7, 0.7] and doc["match_iou"] == 0.5
+    assert doc["thresholds"] == read_settings(default_model_dir())["thresholds"] and doc["match_iou"] == 0.5
     glues = {t["glue"] for t in truths.values() if t["bead_present"]}
     assert glues <= set(doc["per_glue"])
     assert sum(g["beads"] for g in doc["per_glue"].values()) == doc["beads"]

@@ -59,9 +59,12 @@ def _spy(pair, region_finds: bool, near_finds: bool = False) -> RegionSpy:  # ty
     return RegionSpy(det, region_finds, near_finds)
 
 
+BAND_ONLY = PipelineSettings(stereo_near=False)  # the epipolar band search without the R/O-Net shortcut
+
+
 def test_the_right_search_region_holds_the_true_right_box_and_skips_the_whole_image(pair) -> None:  # type: ignore[no-untyped-def]
     spy = _spy(pair, region_finds=True)
-    res = BeadMeasurer(pair.stereo, spy).measure(pair.left, pair.right)
+    res = BeadMeasurer(pair.stereo, spy, BAND_ONLY).measure(pair.left, pair.right)
     assert res.detected
     assert [c[0] for c in spy.calls] == ["detect", "detect_in"]
     x1, y1, x2, y2 = spy.calls[1][1]
@@ -76,7 +79,7 @@ def test_the_right_search_region_holds_the_true_right_box_and_skips_the_whole_im
 
 def test_a_miss_in_the_region_falls_back_to_the_whole_right_image(pair) -> None:  # type: ignore[no-untyped-def]
     spy = _spy(pair, region_finds=False)
-    res = BeadMeasurer(pair.stereo, spy).measure(pair.left, pair.right)
+    res = BeadMeasurer(pair.stereo, spy, BAND_ONLY).measure(pair.left, pair.right)
     assert [c[0] for c in spy.calls] == ["detect", "detect_in", "detect"]
     assert res.detected and "one_side_detected" not in res.flags
 
@@ -129,7 +132,7 @@ def test_stereo_search_measures_what_the_whole_image_search_measures(seed: int) 
     cascade = Cascade()
     pair = render_random_section(seed, glue=("white", "blue", "black")[seed % 3], bead_present=True)
     results = [
-        BeadMeasurer(pair.stereo, cascade, PipelineSettings(stereo_search=flag)).measure(
+        BeadMeasurer(pair.stereo, cascade, PipelineSettings(stereo_search=flag, stereo_near=False)).measure(
             pair.left, pair.right
         )
         for flag in (True, False)
@@ -143,7 +146,7 @@ def test_stereo_search_measures_what_the_whole_image_search_measures(seed: int) 
 
 
 def test_stereo_near_tries_rnet_onet_first_with_the_left_box_side_then_the_band_search(pair) -> None:  # type: ignore[no-untyped-def]
-    near = PipelineSettings(stereo_near=True)
+    near = PipelineSettings()  # on by default
     spy = _spy(pair, region_finds=True, near_finds=True)
     assert BeadMeasurer(pair.stereo, spy, near).measure(pair.left, pair.right).detected
     assert [c[0] for c in spy.calls] == ["detect", "detect_near"]
@@ -153,8 +156,8 @@ def test_stereo_near_tries_rnet_onet_first_with_the_left_box_side_then_the_band_
     assert BeadMeasurer(pair.stereo, miss, near).measure(pair.left, pair.right).detected
     assert [c[0] for c in miss.calls] == ["detect", "detect_near", "detect_in"]
     assert miss.calls[1][1] == miss.calls[2][1]  # the same epipolar region
-    off = _spy(pair, region_finds=True, near_finds=True)  # off by default
-    BeadMeasurer(pair.stereo, off).measure(pair.left, pair.right)
+    off = _spy(pair, region_finds=True, near_finds=True)
+    BeadMeasurer(pair.stereo, off, BAND_ONLY).measure(pair.left, pair.right)
     assert [c[0] for c in off.calls] == ["detect", "detect_in"]
 
 
