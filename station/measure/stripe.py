@@ -23,6 +23,7 @@ rounding, and the unit tests compare them.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -104,10 +105,12 @@ def _median_all(a: NDArray[np.float32]) -> float:
     flat = a.ravel()
     n = int(flat.size)
     k = n // 2
+    part = np.partition(flat, k)
     if n % 2:
-        return float(np.partition(flat, k)[k])
-    part = np.partition(flat, (k - 1, k))
-    return float((part[k - 1] + part[k]) / np.float32(2.0))
+        return float(part[k])
+    # the rank k - 1 value is the largest below rank k: one partition and a max, several times faster than
+    # partitioning at both ranks (NumPy's fast selection takes a single rank)
+    return float((part[:k].max() + part[k]) / np.float32(2.0))
 
 
 def median_f64(a: FloatArray) -> float:
@@ -116,10 +119,10 @@ def median_f64(a: FloatArray) -> float:
     flat = np.asarray(a, dtype=np.float64).ravel()
     n = int(flat.size)
     k = n // 2
+    part = np.partition(flat, k)
     if n % 2:
-        return float(np.partition(flat, k)[k])
-    part = np.partition(flat, (k - 1, k))
-    return float((part[k - 1] + part[k]) / 2.0)
+        return float(part[k])
+    return float((part[:k].max() + part[k]) / 2.0)  # rank k - 1: the largest below rank k
 
 
 def _median_u8(values: NDArray[np.uint8]) -> np.float32:
@@ -316,6 +319,13 @@ _NEAR_DR, _NEAR_DC = (a.ravel() for a in np.mgrid[-2:3, -2:3])
 _NEAR_DR, _NEAR_DC = _NEAR_DR[(_NEAR_DR != 0) | (_NEAR_DC != 0)], _NEAR_DC[(_NEAR_DR != 0) | (_NEAR_DC != 0)]
 
 
+@functools.lru_cache(maxsize=8)
+def _window_offsets(reach: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Row and column offsets of the (2 reach + 1)^2 pixels around a pixel, row by row."""
+    dr, dc = np.mgrid[-reach : reach + 1, -reach : reach + 1]
+    return dr.ravel().astype(np.int64), dc.ravel().astype(np.int64)
+
+
 def run_ends(
     points_px: FloatArray,
     normals_px: FloatArray,
@@ -341,20 +351,31 @@ def run_ends(
     tangent = np.column_stack([-normals_px[:, 1], normals_px[:, 0]])
     if pixels is None:
         pixels = (np.round(points_px[:, 1]).astype(np.int64), np.round(points_px[:, 0]).astype(np.int64))
-    rows, cols = pixels[0] - pixels[0].min() + 2, pixels[1] - pixels[1].min() + 2
-    grid = np.full((int(rows.max()) + 3, int(cols.max()) + 3), -1, dtype=np.int32)
-    grid[rows, cols] = np.arange(n, dtype=np.int32)
-    grid_ok = np.count_nonzero(grid >= 0) == n  # else two centres share a pixel: the grid cannot hold them
+    # the run-end axis below looks up to line_px away: a centre within line_px of another lies at most
+    # floor(line_px) + 1 pixels from its pixel in each coordinate (each is within half a pixel of its own)
+    reach = math.floor(line_px) + 1
+    pad = max(2, reach)
+    rows, cols = pixels[0] - pixels[0].min() + pad, pixels[1] - pixels[1].min() + pad
+    grid = np.full((int(rows.max()) + pad + 1, int(cols.max()) + pad + 1), -1, dtype=np.int32)
+    grid_w = grid.shape[1]
+    flat = rows * grid_w + cols  # each centre's cell in the raveled grid
+    grid_flat = grid.ravel()
+    grid_flat[flat] = np.arange(n, dtype=np.int32)
+    # else two centres share a pixel: the grid cannot hold them
+    grid_ok = np.count_nonzero(grid_flat >= 0) == n
     third = 1.0 / 3.0
     if grid_ok:
-        # every centre against the centres on the 24 pixels around its own, in one n x 24 pass
-        j = grid[rows[:, None] + _NEAR_DR[None, :], cols[:, None] + _NEAR_DC[None, :]]
-        has = j >= 0
-        d = points_px[np.where(has, j, 0)] - points_px[:, None, :]
-        near = has & (np.einsum("nkj,nkj->nk", d, d) <= link_px**2)
-        ahead = np.einsum("nkj,nj->nk", d, tangent)
-        fwd = np.any(near & (ahead > third), axis=1)
-        back = np.any(near & (ahead < -third), axis=1)
+        # every centre against the centres on the 24 pixels around its own, as a list of the pairs found
+        j = grid_flat[flat[:, None] + (_NEAR_DR * grid_w + _NEAR_DC)[None, :]]
+        found = j >= 0
+        i = np.nonzero(found)[0]
+        d = points_px[j[found]] - points_px[i]
+        near = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= link_px**2
+        ahead = d[:, 0] * tangent[i, 0] + d[:, 1] * tangent[i, 1]
+        fwd = np.zeros(n, dtype=bool)
+        back = np.zeros(n, dtype=bool)
+        fwd[i[near & (ahead > third)]] = True
+        back[i[near & (ahead < -third)]] = True
     else:
         from scipy.spatial import cKDTree
 
@@ -379,19 +400,28 @@ def run_ends(
     out = np.vstack([tangent[idx_f], -tangent[idx_b]])
     # At a run's tip the Hessian's axes turn (the blob's curvature along the stripe competes with the one
     # across it), so the direction out of the run is the principal axis of its last centres instead: those
-    # within line_px behind the end.
-    rel = points_px[None, :, :] - points_px[idx][:, None, :]  # ends x n x 2
-    behind = (np.einsum("enk,enk->en", rel, rel) <= line_px**2) & (np.einsum("enk,ek->en", rel, out) < 0.0)
-    w = behind.astype(np.float64)
-    count = w.sum(axis=1) + 1.0  # with the end itself (at rel = 0)
-    rx, ry = rel[..., 0], rel[..., 1]
-    mx, my = (w * rx).sum(axis=1) / count, (w * ry).sum(axis=1) / count
-    sxx = (w * rx * rx).sum(axis=1) / count - mx * mx
-    syy = (w * ry * ry).sum(axis=1) / count - my * my
-    sxy = (w * rx * ry).sum(axis=1) / count - mx * my
+    # within line_px behind the end. The candidates are the centres on the pixels around each end's own
+    # (every centre where the grid cannot hold them), so the sums run over a few dozen pairs per end.
+    n_e = len(idx)
+    if grid_ok:
+        dr, dc = _window_offsets(reach)
+        jw = grid_flat[flat[idx][:, None] + (dr * grid_w + dc)[None, :]]
+        found = jw >= 0
+        e_i, j_i = np.nonzero(found)[0], jw[found]
+    else:
+        e_i, j_i = np.repeat(np.arange(n_e), n), np.tile(np.arange(n), n_e)
+    rel = points_px[j_i] - points_px[idx[e_i]]
+    rx, ry = rel[:, 0], rel[:, 1]
+    behind = (rx * rx + ry * ry <= line_px**2) & (rx * out[e_i, 0] + ry * out[e_i, 1] < 0.0)
+    e_b, rx, ry = e_i[behind], rx[behind], ry[behind]
+    count = np.bincount(e_b, minlength=n_e) + 1.0  # with the end itself (at rel = 0)
+    mx, my = np.bincount(e_b, rx, n_e) / count, np.bincount(e_b, ry, n_e) / count
+    sxx = np.bincount(e_b, rx * rx, n_e) / count - mx * mx
+    syy = np.bincount(e_b, ry * ry, n_e) / count - my * my
+    sxy = np.bincount(e_b, rx * ry, n_e) / count - mx * my
     theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the principal axis of the 2 x 2 scatter
     axis = np.column_stack([np.cos(theta), np.sin(theta)])
-    axis *= np.where(np.einsum("ek,ek->e", axis, out) < 0.0, -1.0, 1.0)[:, None]
+    axis *= np.where(axis[:, 0] * out[:, 0] + axis[:, 1] * out[:, 1] < 0.0, -1.0, 1.0)[:, None]
     use = count >= 4.0
     out[use] = axis[use]
     return idx, out
@@ -450,17 +480,18 @@ def subpixel_run_ends(
     n_e, n_u = len(idx), len(u)
     p = points_px[idx]
     nrm = np.column_stack([-t_out[:, 1], t_out[:, 0]])
-    base = p[:, None, :] + u[None, :, None] * t_out[:, None, :]  # ends x u x 2
-
-    def sample(offsets: FloatArray) -> NDArray[np.float32]:
-        q = base[:, :, None, :] + offsets[None, None, :, None] * nrm[:, None, None, :]
-        mx = q[..., 0].reshape(n_e * n_u, -1).astype(np.float32)
-        my = q[..., 1].reshape(n_e * n_u, -1).astype(np.float32)
-        vals = cv2.remap(raw, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return np.asarray(vals, dtype=np.float32).reshape(n_e, n_u, -1)
-
-    bg = sample(vb).sum(axis=2) / np.float32(len(vb))  # beside the stripe, three pixels out each side
-    across = sample(v) - bg[:, :, None]  # ends x u x v: the light across the stripe, background removed
+    # the sample points, ends x u x offsets, one coordinate at a time: along the run's line (u), then across
+    # it, on the stripe (v) and beside it, three pixels out each side (vb); all in one remap
+    offsets = np.concatenate([v, vb])
+    maps = []
+    for c in (0, 1):
+        base = p[:, c : c + 1] + u[None, :] * t_out[:, c : c + 1]  # ends x u
+        q = base[:, :, None] + offsets[None, None, :] * nrm[:, c, None, None]
+        maps.append(q.reshape(n_e * n_u, -1).astype(np.float32))
+    vals = cv2.remap(raw, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    vals = np.asarray(vals, dtype=np.float32).reshape(n_e, n_u, -1)
+    bg = vals[:, :, len(v) :].sum(axis=2) / np.float32(len(vb))
+    across = vals[:, :, : len(v)] - bg[:, :, None]  # ends x u x v: the light across, background removed
     light = across.sum(axis=2)  # ends x u
     inside = u <= -1.0
     n_in = float(np.count_nonzero(inside))
@@ -472,20 +503,16 @@ def subpixel_run_ends(
     start = int(np.searchsorted(u, -1.0))
     bright = level > max(5.0 * noise_grey * np.sqrt(len(v)), 1.0)
     rows_e = np.arange(n_e)
-
-    def crossing(fraction: float) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """Per end: where the light first falls under ``fraction`` of its level (u), and whether it does."""
-        thr = fraction * level
-        below = light[:, start:] < thr[:, None]
-        hit = np.any(below, axis=1)
-        k = start + np.argmax(below, axis=1)
-        k0 = np.maximum(k - 1, 0)
-        a0, a1 = light[rows_e, k0], light[rows_e, k]
-        frac = np.where(a0 != a1, (a0 - thr) / np.where(a0 != a1, a0 - a1, 1.0), 0.0)
-        return u[k0] + frac * (u[k] - u[k0]), hit & (k > 0)
-
-    u20, hit20 = crossing(0.2)
-    u50, hit50 = crossing(0.5)
+    # per end, where the light first falls under 20 % and under 50 % of its level (u), and whether it does
+    thr = np.array([0.2, 0.5], dtype=level.dtype)[:, None] * level[None, :]  # 2 x ends, as level (float32)
+    below = light[None, :, start:] < thr[:, :, None]
+    k = start + np.argmax(below, axis=2)
+    hit = np.any(below, axis=2) & (k > 0)
+    k0 = np.maximum(k - 1, 0)
+    a0, a1 = light[rows_e[None, :], k0], light[rows_e[None, :], k]
+    frac = np.where(a0 != a1, (a0 - thr) / np.where(a0 != a1, a0 - a1, 1.0), 0.0)
+    u_cross = u[k0] + frac * (u[k] - u[k0])
+    u20, u50, hit20, hit50 = u_cross[0], u_cross[1], hit[0], hit[1]
     z_blur = _EDGE_Z_20 * blur
     # a Gaussian-blurred edge falls from 50 % to 20 % within 0.84 blur sigmas; a longer tail is the glow of
     # translucent glue beyond the edge, under which a 20 % threshold runs on into the bead
@@ -849,7 +876,10 @@ def near_line_pairs(
             if total <= n * m // 4:
                 rows = np.repeat(np.arange(n, dtype=np.int64), counts)
                 cols = order[np.repeat(lo - (np.cumsum(counts) - counts), counts) + np.arange(total)]
-                d = (np.einsum("ij,ij->i", normals[rows], pts[cols]) + lines[rows, 2]).astype(np.float32)
+                line_x, line_y, line_c = np.ascontiguousarray(lines.T)
+                pts_x, pts_y = np.ascontiguousarray(pts.T)
+                d64 = line_x[rows] * pts_x[cols] + line_y[rows] * pts_y[cols] + line_c[rows]
+                d = d64.astype(np.float32)
                 keep = np.abs(d) < radius_px
                 return rows[keep], cols[keep].astype(np.int64), d[keep]
     d_all = (normals @ pts.T + lines[:, 2:3]).astype(np.float32)  # n x m (px)
@@ -1141,16 +1171,21 @@ def _own_run_continuations(
     if len(cand) == 0:
         return none
     # linked through the camera's own centres: grow from the placed ones, one link at a time
-    dcc = und[cand, None, :] - und[None, cand, :]
-    d_cc = dcc[:, :, 0] ** 2 + dcc[:, :, 1] ** 2 <= link_px**2
+    cand_x, cand_y = np.ascontiguousarray(und[cand].T)
+    d_cc = (cand_x[:, None] - cand_x[None, :]) ** 2 + (cand_y[:, None] - cand_y[None, :]) ** 2 <= link_px**2
     linked = _grow_links(d_ca <= link_px**2, d_cc, int(np.ceil(reach_px / 0.5)))
     cand = cand[linked]
     if len(cand) == 0:
         return none
     placed = ray_plane_points(ideal, und[cand], side, origin, normal)
     acc_pts = pts_mm[acc_idx]
-    diff3 = placed[:, None, :] - acc_pts[None, :, :]
-    dist2 = np.einsum("kaj,kaj->ka", diff3, diff3)  # squared: the same nearest neighbours
+    # squared distances, placed x accepted, one coordinate at a time (rows of the accepted points' length,
+    # not a k x n x 3 array with its short inner loops); squared: the same nearest neighbours
+    acc_x, acc_y, acc_z = np.ascontiguousarray(acc_pts.T)
+    dx3 = placed[:, 0:1] - acc_x[None, :]
+    dy3 = placed[:, 1:2] - acc_y[None, :]
+    dz3 = placed[:, 2:3] - acc_z[None, :]
+    dist2 = dx3 * dx3 + dy3 * dy3 + dz3 * dz3
     near = acc_pts[np.argpartition(dist2, neighbours - 1, axis=1)[:, :neighbours]]  # k x neighbours x 3
     centre = near.mean(axis=1)
     spread = near - centre[:, None, :]
@@ -1191,10 +1226,13 @@ def _consistent_with_other(
     lo, hi = other_und.min(axis=0), other_und.max(axis=0)
     axis = int(np.argmax(hi - lo))
     out = (proj_px[:, axis] > lo[axis] + 1.0) & (proj_px[:, axis] < hi[axis] - 1.0)
-    offsets = proj_px[:, None, :] - other_und[None, :, :]  # n x m x 2
-    dist = np.linalg.norm(offsets, axis=2)
+    # n x m, one coordinate at a time
+    other_x, other_y = np.ascontiguousarray(other_und.T)
+    ox = proj_px[:, 0:1] - other_x[None, :]
+    oy = proj_px[:, 1:2] - other_y[None, :]
+    dist = np.sqrt(ox * ox + oy * oy)
     seen = dist.min(axis=1) <= agree_px
-    across = np.abs(np.einsum("nmk,mk->nm", offsets, other_normals))
+    across = np.abs(ox * other_normals[None, :, 0] + oy * other_normals[None, :, 1])
     near = dist <= near_px
     along = np.any(near & (across <= line_px), axis=1)
     return out & (seen | ~np.any(near, axis=1) | along)
@@ -1225,16 +1263,17 @@ def _ends_to_move(
     if len(has) == 0 or len(cand) == 0:
         return none
     end_px, t_out = ends[has, :2], ends[has, 2:]
-    rel = curve.points_px[cand][None, :, :] - end_px[:, None, :]  # ends x placed x 2
-    along = np.einsum("epk,ek->ep", rel, t_out)
-    across = np.abs(rel[..., 0] * -t_out[:, None, 1] + rel[..., 1] * t_out[:, None, 0])
+    # ends x placed, one coordinate at a time
+    cand_x, cand_y = np.ascontiguousarray(curve.points_px[cand].T)
+    tx, ty = t_out[:, 0:1], t_out[:, 1:2]
+    rx = cand_x[None, :] - end_px[:, 0:1]
+    ry = cand_y[None, :] - end_px[:, 1:2]
+    along = rx * tx + ry * ty
+    across = np.abs(rx * -ty + ry * tx)
     # not past the run's own last centre (a centre ahead of it belongs to the next run)
-    own = np.einsum("ek,ek->e", curve.points_px[has] - end_px, t_out)
-    near = (
-        (np.hypot(rel[..., 0], rel[..., 1]) <= reach_px)
-        & (across <= across_px)
-        & (along <= own[:, None] + 0.5)
-    )
+    own_rel = curve.points_px[has] - end_px
+    own = own_rel[:, 0] * t_out[:, 0] + own_rel[:, 1] * t_out[:, 1]
+    near = (np.hypot(rx, ry) <= reach_px) & (across <= across_px) & (along <= own[:, None] + 0.5)
     ok = np.any(near, axis=1)
     if not np.any(ok):
         return none
@@ -1247,8 +1286,11 @@ def _ends_to_move(
     which, shift, t_ok = which[keep], shift[keep], t_out[ok][keep]
     # the moved centre keeps its place across the stripe and takes the end's place along it
     target = curve.points_px[which] + shift[:, None] * t_ok
-    which, first = np.unique(which, return_index=True)
-    return which.astype(np.int64), target[first]
+    # np.unique(which, return_index=True) (each centre once, at its first entry), without its overhead
+    order = np.argsort(which, kind="stable")
+    srt = which[order]
+    first = order[np.concatenate([[True], srt[1:] != srt[:-1]])]
+    return which[first].astype(np.int64), target[first]
 
 
 def triangulate_stripes(
@@ -1333,7 +1375,8 @@ def triangulate_stripes(
     with np.errstate(invalid="ignore"):
         keep &= np.all(np.isfinite(pts), axis=1)
         keep &= np.abs((pts - origin) @ normal) <= tol
-        keep &= np.linalg.norm(partner - predicted, axis=1) <= agree_px
+        miss = partner - predicted
+        keep &= np.sqrt(miss[:, 0] * miss[:, 0] + miss[:, 1] * miss[:, 1]) <= agree_px
     mono = np.zeros(len(ul), dtype=bool)
     if monocular:
         # 4. the rest along their own rays, verified in the other image
@@ -1386,7 +1429,7 @@ def triangulate_stripes(
         origin,
         normal,
         sigma,
-        float(np.mean(final[:n_left])),
-        float(np.mean(final[n_left:])),
+        np.count_nonzero(final[:n_left]) / n_left,  # the mean of the flags, exactly
+        np.count_nonzero(final[n_left:]) / (len(final) - n_left),
         end_mm[final],
     )

@@ -529,3 +529,34 @@ def test_run_ends_in_the_cloud_lie_on_the_laser_plane_next_to_their_points(pair)
     sides = set(cloud.from_left[has][near_toe].tolist())
     assert sides == {True, False}
     assert float(np.max(np.abs(world_end[near_toe, 0] - toe_x))) < 0.1
+
+
+def test_run_end_directions_from_the_pixel_grid_equal_the_all_pairs_fallback() -> None:
+    # a bent run two centres thick with jitter: the ends' principal axes come from their last few centres
+    # (each centre within half a pixel of its own pixel, one per pixel, as extract_centres makes them)
+    rng = np.random.default_rng(7)
+    cols = np.tile(np.arange(10, 61), 2)
+    rows = np.floor(40.0 + 0.01 * (cols - 35.0) ** 2).astype(np.int64) + np.repeat([0, 1], len(cols) // 2)
+    pts = np.column_stack([cols, rows]) + rng.uniform(-0.45, 0.45, (len(cols), 2))
+    slope = 0.02 * (pts[:, 0] - 35.0)
+    normals = np.column_stack([-slope, np.ones(len(pts))]) / np.hypot(slope, 1.0)[:, None]
+    pixels = (rows, cols.astype(np.int64))
+    idx, out = run_ends(pts, normals, pixels)
+    shared = np.zeros(len(pts), dtype=np.int64)  # every centre on one pixel: the grid cannot hold them
+    idx_all, out_all = run_ends(pts, normals, (shared, shared))
+    assert len(idx) >= 2
+    np.testing.assert_array_equal(idx, idx_all)
+    np.testing.assert_allclose(out, out_all, rtol=0.0, atol=1e-12)
+    # the principal axis, not the last centre's own tangent, gives the direction at (at least) one end
+    tangent = np.column_stack([-normals[idx, 1], normals[idx, 0]])
+    assert float(np.max(np.abs(np.abs(np.einsum("ek,ek->e", out, tangent)) - 1.0))) > 1e-4
+
+
+def test_medians_of_tied_values_equal_numpy() -> None:
+    from station.measure.stripe import _median_all, median_f64
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 10, 11, 400, 401):
+        values = rng.integers(0, 5, n).astype(np.float64)  # many ties at the two middle ranks
+        assert median_f64(values) == float(np.median(values))
+        assert _median_all(values.astype(np.float32)) == float(np.median(values.astype(np.float32)))
