@@ -155,10 +155,10 @@ def _median(a: FloatArray) -> float:
     flat = np.asarray(a, dtype=np.float64).ravel()
     n = int(flat.size)
     k = n // 2
+    part = np.partition(flat, k)
     if n % 2:
-        return float(np.partition(flat, k)[k])
-    part = np.partition(flat, (k - 1, k))
-    return float((part[k - 1] + part[k]) / 2.0)
+        return float(part[k])
+    return float((part[:k].max() + part[k]) / 2.0)  # rank k - 1: the largest below rank k
 
 
 def _fit_toe(
