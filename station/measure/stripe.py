@@ -1284,6 +1284,8 @@ def _ends_to_move(
     # the bead's glow or a junction beside the stripe, which the matching refused rightly
     keep = (which == has[ok]) | (np.abs(shift) <= stand_in_px)
     which, shift, t_ok = which[keep], shift[keep], t_out[ok][keep]
+    if which.size == 0:
+        return none
     # the moved centre keeps its place across the stripe and takes the end's place along it
     target = curve.points_px[which] + shift[:, None] * t_ok
     # np.unique(which, return_index=True) (each centre once, at its first entry), without its overhead

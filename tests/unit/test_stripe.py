@@ -560,3 +560,32 @@ def test_medians_of_tied_values_equal_numpy() -> None:
         values = rng.integers(0, 5, n).astype(np.float64)  # many ties at the two middle ranks
         assert median_f64(values) == float(np.median(values))
         assert _median_all(values.astype(np.float32)) == float(np.median(values.astype(np.float32)))
+
+
+def test_a_run_end_whose_only_stand_in_is_too_far_moves_no_centre() -> None:
+    """The last centre refused and the nearest placed one 2.5 px back (more than a stand-in may move):
+    nothing moves, and an empty result is no error (a 300-section bench run once raised here)."""
+    from station.measure.stripe import StripeCurve, _ends_to_move
+
+    n = 11
+    points = np.column_stack([np.arange(n, dtype=np.float64), np.zeros(n)])
+    ends = np.full((n, 4), np.nan)
+    ends[n - 1] = [10.5, 0.0, 1.0, 0.0]
+    curve = StripeCurve(
+        points_px=points,
+        contrast=np.full(n, 50.0),
+        saturated=np.zeros(n, dtype=bool),
+        normal_px=np.tile([0.0, 1.0], (n, 1)),
+        axis="columns",
+        noise_grey=2.0,
+        sigma_px=1.0,
+        run_end_px=ends,
+    )
+    placed = np.zeros(n, dtype=bool)
+    placed[8] = True
+    moved, target = _ends_to_move(curve, placed)
+    assert moved.shape == (0,) and target.shape == (0, 2)
+    placed[9] = True  # 1.5 px back: a stand-in that may move, to the end
+    moved, target = _ends_to_move(curve, placed)
+    assert moved.tolist() == [9]
+    np.testing.assert_allclose(target, [[10.5, 0.0]], atol=1e-12)
