@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from station.measure.mtcnn import Cascade
 
 MODEL_FILES = ("pnet.onnx", "rnet.onnx", "onet.onnx")
+MISSED_SHOWN = 20  # missed images named in the readable eval output
 
 
 def _cascade(args: argparse.Namespace) -> Cascade:
@@ -132,8 +133,9 @@ def _eval(args: argparse.Namespace) -> int:
         f"(p95 {wall['p95']:.1f} / {cpu['p95']:.1f} ms)"
     )
     if doc["missed"]:
-        more = doc["missed_count"] - len(doc["missed"])
-        print(f"missed: {', '.join(doc['missed'])}" + (f" and {more} more" if more > 0 else ""))
+        shown = doc["missed"][:MISSED_SHOWN]  # the table stays readable; --json lists them all
+        more = doc["missed_count"] - len(shown)
+        print(f"missed: {', '.join(shown)}" + (f" and {more} more (--json lists all)" if more > 0 else ""))
     return 0
 
 

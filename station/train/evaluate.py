@@ -185,7 +185,7 @@ def evaluate_cascade(
         "keypoint_error_px": per_point,
         "time_per_image_ms": _time_stats_ms(times_s),
         "cpu_time_per_image_ms": _time_stats_ms(cpu_s),
-        "missed": misses[:20],
+        "missed": misses,  # every missed image: what the next training data should cover
         "missed_count": len(misses),
         **(
             {"per_group": {k: _group_figures(v) for k, v in sorted(per_group.items())}}

@@ -94,3 +94,17 @@ def test_iter_dataset_reads_both_sides_in_the_renderer_layout(tmp_path: Path) ->
     np.testing.assert_allclose(right.box_px, [5, 6, 7, 8])
     with pytest.raises(InputError):
         list(iter_dataset(tmp_path / "missing"))
+
+
+def test_every_missed_image_is_listed() -> None:
+    from station.train.evaluate import evaluate_cascade
+    from station.train.samples import Truth
+
+    class Blind:
+        def detect(self, image: np.ndarray) -> list[Any]:
+            return []
+
+    truth = Truth(np.array([10.0, 10.0, 40.0, 30.0]), np.full((5, 2), 20.0))
+    items = [(f"img{i}", np.zeros((50, 50), np.uint8), truth) for i in range(25)]
+    doc = evaluate_cascade(Blind(), items)  # type: ignore[arg-type]
+    assert doc["missed_count"] == 25 and doc["missed"] == [f"img{i}" for i in range(25)]
