@@ -340,19 +340,8 @@ def _surface_point(
     y: float,
 ) -> float:
     """Surface z at one point (``Part.surface_z``: substrate plus glue), as MODE_SURFACE."""
-    thick = 0.0
-    if bead[0] != 0.0:
-        s, d = _closest(seg, x, y)
-        if abs(d) < bead[8]:
-            w, h, off = _profile(bead, var, defects, s)
-            thick = _thickness_edge(bead, w, h, off, d)[0]
-    for b in range(blobs.shape[0]):
-        ex = x - blobs[b, 0]
-        ey = y - blobs[b, 1]
-        r2 = (ex**2 + ey**2) / blobs[b, 2] ** 2
-        tb = blobs[b, 3] * (1.0 - r2) if r2 < 1.0 else 0.0
-        thick = max(thick, tb)
-    return _substrate_z(bead, x, y) + thick
+    s, d = _closest(seg, x, y) if bead[0] != 0.0 else (0.0, math.inf)  # no bead: no glue at any d
+    return _surface_at(bead, var, defects, blobs, x, y, s, d)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
