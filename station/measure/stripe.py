@@ -364,14 +364,19 @@ def run_ends(
     # else two centres share a pixel: the grid cannot hold them
     grid_ok = np.count_nonzero(grid_flat >= 0) == n
     third = 1.0 / 3.0
+    pts_x, pts_y = np.ascontiguousarray(points_px.T)
     if grid_ok:
-        # every centre against the centres on the 24 pixels around its own, as a list of the pairs found
+        # every centre against the centres on the 24 pixels around its own, as a list of the pairs found;
+        # gathered one coordinate at a time (1-D gathers: the same values as the n x 2 rows, at half the cost)
         j = grid_flat[flat[:, None] + (_NEAR_DR * grid_w + _NEAR_DC)[None, :]]
         found = j >= 0
         i = np.nonzero(found)[0]
-        d = points_px[j[found]] - points_px[i]
-        near = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= link_px**2
-        ahead = d[:, 0] * tangent[i, 0] + d[:, 1] * tangent[i, 1]
+        jf = j[found]
+        tan_x, tan_y = np.ascontiguousarray(tangent.T)
+        d0 = pts_x[jf] - pts_x[i]
+        d1 = pts_y[jf] - pts_y[i]
+        near = d0 * d0 + d1 * d1 <= link_px**2
+        ahead = d0 * tan_x[i] + d1 * tan_y[i]
         fwd = np.zeros(n, dtype=bool)
         back = np.zeros(n, dtype=bool)
         fwd[i[near & (ahead > third)]] = True
@@ -410,9 +415,11 @@ def run_ends(
         e_i, j_i = np.nonzero(found)[0], jw[found]
     else:
         e_i, j_i = np.repeat(np.arange(n_e), n), np.tile(np.arange(n), n_e)
-    rel = points_px[j_i] - points_px[idx[e_i]]
-    rx, ry = rel[:, 0], rel[:, 1]
-    behind = (rx * rx + ry * ry <= line_px**2) & (rx * out[e_i, 0] + ry * out[e_i, 1] < 0.0)
+    own = idx[e_i]
+    rx = pts_x[j_i] - pts_x[own]
+    ry = pts_y[j_i] - pts_y[own]
+    out_x, out_y = np.ascontiguousarray(out.T)
+    behind = (rx * rx + ry * ry <= line_px**2) & (rx * out_x[e_i] + ry * out_y[e_i] < 0.0)
     e_b, rx, ry = e_i[behind], rx[behind], ry[behind]
     count = np.bincount(e_b, minlength=n_e) + 1.0  # with the end itself (at rel = 0)
     mx, my = np.bincount(e_b, rx, n_e) / count, np.bincount(e_b, ry, n_e) / count
@@ -964,7 +971,6 @@ def _crossings_from_pairs(
     """Each line's crossing with the line fitted to its centres (``rows`` grouped by line): (crossings,
     counts) as :func:`crossings_undistorted` returns them."""
     n = len(lines)
-    out = np.full((n, 2), np.nan)
     # the weighted moments of each line's centres: one grouped sum over the (sorted) line indices
     terms = np.empty((len(rows), 6))
     terms[:, 0] = wv
@@ -997,11 +1003,14 @@ def _crossings_from_pairs(
     dot = lines[:, 0] * tx + lines[:, 1] * ty
     well = np.abs(dot) > 0.2  # the epipolar line must cut the stripe at more than ~12 degrees
     tau = -(lines[:, 0] * mx + lines[:, 1] * my + lines[:, 2]) / np.where(well, dot, 1.0)
-    hit = np.column_stack([mx + tau * tx, my + tau * ty])
     enough = support >= 2
     good = has & enough & single & well & (np.abs(tau) <= 2.0 * radius_px + 2.0)
     counts = np.where(good, 1, np.where(has & enough & ~single, 2, 0)).astype(np.int64)
-    out[good] = hit[good]
+    # the crossings where good, NaN elsewhere, filled in place
+    out = np.empty((n, 2))
+    out[:, 0] = mx + tau * tx
+    out[:, 1] = my + tau * ty
+    out[~good] = np.nan
     return out, counts
 
 
@@ -1144,6 +1153,7 @@ def _own_run_continuations(
     link_px: float = 1.6,
     reach_px: float = 6.0,
     neighbours: int = 8,
+    on_plane_mm: FloatArray | None = None,
 ) -> tuple[NDArray[np.int64], FloatArray]:
     """One camera's centres that continue its own accepted stripe, placed on the laser plane along their rays.
 
@@ -1152,8 +1162,10 @@ def _own_run_continuations(
     stops where the later of the two cameras stops. A centre not yet placed is added when it is linked to
     the camera's accepted centres through its own centres (each within ``link_px`` of the next, at most
     ``reach_px`` from an accepted one), and its ray meets the laser plane within ``tol_mm`` of the straight
-    line through the ``neighbours`` nearest accepted points of the same camera, beyond their span. Returns
-    (indices into ``und``, points mm).
+    line through the ``neighbours`` nearest accepted points of the same camera, beyond their span.
+    ``on_plane_mm`` (per centre of ``und``: where its ray meets the plane, as :func:`ray_plane_points` gives
+    it), when the caller has it, saves computing the candidates' again. Returns (indices into ``und``,
+    points mm).
     """
     none = (np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
     acc_idx = np.nonzero(accepted)[0]
@@ -1177,7 +1189,10 @@ def _own_run_continuations(
     cand = cand[linked]
     if len(cand) == 0:
         return none
-    placed = ray_plane_points(ideal, und[cand], side, origin, normal)
+    if on_plane_mm is None:
+        placed = ray_plane_points(ideal, und[cand], side, origin, normal)
+    else:
+        placed = on_plane_mm[cand]
     acc_pts = pts_mm[acc_idx]
     # squared distances, placed x accepted, one coordinate at a time (rows of the accepted points' length,
     # not a k x n x 3 array with its short inner loops); squared: the same nearest neighbours
@@ -1337,14 +1352,14 @@ def triangulate_stripes(
     counts = np.concatenate([n_l, n_r])
     from_left = np.arange(len(ul)) < n_left
     ok = counts == 1
-    if np.sum(ok) < 3:
+    if np.count_nonzero(ok) < 3:
         return empty_cloud()
     pts = np.full((len(ul), 3), np.nan)
     pts[ok] = ideal.triangulate(ul[ok], ur[ok])
     origin, normal, inl = fit_plane(pts[ok], plane_tol_mm)
     dist_inl = np.abs((pts[ok][inl] - origin) @ normal)
     sigma = float(1.4826 * median_f64(dist_inl)) if len(dist_inl) else plane_tol_mm
-    tol = float(np.clip(4.0 * sigma, 0.01, plane_tol_mm))
+    tol = min(max(4.0 * sigma, 0.01), float(plane_tol_mm))  # np.clip of one value
     # 1b. the plane's prediction of every centre's partner (ray -> plane -> other camera)
     seed_und = np.where(from_left[:, None], ul, ur)
     plane_pts = np.vstack(
@@ -1395,7 +1410,15 @@ def triangulate_stripes(
         # 5. single-camera points that continue a camera's own stripe past where the other camera lost it
         for side, lo_i, hi_i, und_s in (("left", 0, n_left, und_l), ("right", n_left, len(ul), und_r)):
             add, add_pts = _own_run_continuations(
-                ideal, side, und_s, final[lo_i:hi_i], pts[lo_i:hi_i], origin, normal, tol
+                ideal,
+                side,
+                und_s,
+                final[lo_i:hi_i],
+                pts[lo_i:hi_i],
+                origin,
+                normal,
+                tol,
+                on_plane_mm=plane_pts[lo_i:hi_i],  # each centre's ray on the plane, from step 1b
             )
             if len(add):
                 proj_l, proj_r = ideal.project(add_pts)

@@ -20,6 +20,8 @@ are single points above the crown) and placed by a robust quadratic over the who
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -103,15 +105,17 @@ def fit_plane(
     inl = np.ones(len(points_mm), dtype=bool)
     origin = points_mm.mean(axis=0)
     normal = np.array([0.0, 0.0, 1.0])
-    for _ in range(iterations):
-        pts = points_mm[inl]
+    for it in range(iterations):
+        # the first pass takes every point: the points and their mean as they are, without copies
+        pts = points_mm if it == 0 else points_mm[inl]
         if len(pts) < 3:
             break
-        origin = pts.mean(axis=0)
+        if it:
+            origin = pts.mean(axis=0)
         _, _, vt = np.linalg.svd(pts - origin, full_matrices=False)
         normal = vt[2]
         new = np.abs((points_mm - origin) @ normal) <= tol_mm
-        if np.array_equal(new, inl) or np.sum(new) < 3:
+        if bool((new == inl).all()) or np.count_nonzero(new) < 3:  # np.array_equal, np.sum
             break
         inl = new
     return origin, normal, inl
@@ -129,7 +133,8 @@ def _polyfit(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
     if deg > 2:
         out: FloatArray = np.polyfit(x, y, deg)
         return out
-    xm, ym = float(np.mean(x)), float(np.mean(y))
+    # np.mean's own arithmetic (one pairwise sum, divided by the count) without its wrapper
+    xm, ym = float(x.sum() / len(x)), float(y.sum() / len(y))
     t, v = x - xm, y - ym
     stt = float(t @ t)
     if stt <= 0.0:
@@ -161,6 +166,20 @@ def _median(a: FloatArray) -> float:
     return float((part[:k].max() + part[k]) / 2.0)  # rank k - 1: the largest below rank k
 
 
+def _inverse_00(m: FloatArray) -> float:
+    """``np.linalg.pinv(m)[0, 0]`` of a symmetric 3 x 3 normal matrix, by its cofactor (a third of the cost
+    of pinv's SVD; the value only sets a significance test). A near-singular matrix goes to pinv, whose
+    cut-off of small singular values then matters."""
+    a00, a01, a02 = float(m[0, 0]), float(m[0, 1]), float(m[0, 2])
+    a11, a12, a22 = float(m[1, 1]), float(m[1, 2]), float(m[2, 2])
+    c00 = a11 * a22 - a12 * a12
+    det = a00 * c00 + a01 * (a02 * a12 - a01 * a22) + a02 * (a01 * a12 - a02 * a11)
+    scale = max(abs(a00), abs(a11), abs(a22))
+    if not (math.isfinite(det) and det > 1e-9 * scale**3):
+        return float(np.linalg.pinv(m)[0, 0])
+    return c00 / det
+
+
 def _fit_toe(
     s_band: FloatArray, h_band: FloatArray, floor: float, curvature_sigmas: float = 5.0
 ) -> float | None:
@@ -173,15 +192,18 @@ def _fit_toe(
     of the band's own scatter; a line through a wavy band is the steadier estimate of where it lands.
     """
     n = len(s_band)
-    span = float(np.ptp(h_band)) if n else 0.0
+    span = float(h_band.max() - h_band.min()) if n else 0.0  # np.ptp
     if n < 2 or span <= 0.0:
         return None
     if n >= 6 and span > 4.0 * floor:
-        design = np.column_stack([h_band**2, h_band, np.ones(n)])
+        design = np.empty((n, 3))
+        design[:, 0] = h_band**2
+        design[:, 1] = h_band
+        design[:, 2] = 1.0
         coef, *_ = np.linalg.lstsq(design, s_band, rcond=None)
         res = s_band - design @ coef
         var = float(res @ res) / max(n - 3, 1)
-        se = float(np.sqrt(max(var * float(np.linalg.pinv(design.T @ design)[0, 0]), 1e-30)))
+        se = float(np.sqrt(max(var * _inverse_00(design.T @ design), 1e-30)))
         if abs(float(coef[0])) > curvature_sigmas * se:
             return float(coef[2])
     return float(_polyfit(h_band, s_band, 1)[1])  # s at h = 0
@@ -221,6 +243,7 @@ def _flank_toe(
     curvature_sigmas: float = 5.0,
     confirm_mm: float = 0.0,
     confirm_points: int = 3,
+    foot: int | str | None = "search",
 ) -> float | None:
     """s where the flank reaches height 0, for one side of the apex.
 
@@ -229,9 +252,13 @@ def _flank_toe(
     it, so the flank is fitted (s as a quadratic in h where the band shows curvature, else a line:
     ``_fit_toe``) on the band between ``low``
     and ``high`` that lies farther than that from the current toe estimate, and extrapolated to h = 0; the
-    estimate is iterated from the foot. The toe stays between the fitted band and the foot.
+    estimate is iterated from the foot. The toe stays between the fitted band and the foot. ``foot`` is
+    :func:`foot_index` of these arguments when the caller has it already ("search": find it here).
     """
-    found = foot_index(s, h, floor=floor, high=high, confirm_mm=confirm_mm, confirm_points=confirm_points)
+    if isinstance(foot, str):
+        found = foot_index(s, h, floor=floor, high=high, confirm_mm=confirm_mm, confirm_points=confirm_points)
+    else:
+        found = foot
     if found is None:
         return None
     foot = found
@@ -284,13 +311,20 @@ def ghost_points(s: FloatArray, h: FloatArray, *, reach_mm: float, drop_mm: floa
     idx = np.arange(n)
     lo = np.searchsorted(s, s - reach_mm, side="left")
     hi = np.searchsorted(s, s + reach_mm, side="right")
-    left_max = np.full(n, -np.inf)
-    right_max = np.full(n, -np.inf)
-    for k in range(1, int(max(np.max(idx - lo), np.max(hi - 1 - idx), 0)) + 1):
-        has_left = idx - k >= lo
-        left_max[has_left] = np.maximum(left_max[has_left], h[idx[has_left] - k])
-        has_right = idx + k <= hi - 1
-        right_max[has_right] = np.maximum(right_max[has_right], h[idx[has_right] + k])
+    reach = int(max((idx - lo).max(), (hi - 1 - idx).max(), 0))
+    if reach == 0:
+        return np.zeros(n, dtype=bool)
+    # the highest point within reach on each side: every point against its ``reach`` neighbours each way at
+    # once (a reach x n table over a copy of h padded with -inf, reduced over its short axis), not a loop
+    padded = np.concatenate([np.full(reach, -np.inf), h, np.full(reach, -np.inf)])
+    steps = np.arange(1, reach + 1)
+    before = idx[None, :] - steps[:, None]  # reach x n
+    after = idx[None, :] + steps[:, None]
+    left = padded[before + reach]
+    left[before < lo[None, :]] = -np.inf
+    right = padded[after + reach]
+    right[after > hi[None, :] - 1] = -np.inf
+    left_max, right_max = left.max(axis=0), right.max(axis=0)
     out: NDArray[np.bool_] = (left_max > h + drop_mm) & (right_max > h + drop_mm)
     return out
 
@@ -378,9 +412,10 @@ def analyse_section(
     if len(pts) < cfg.min_points:
         return None
     origin, normal, inl = fit_plane(pts, cfg.plane_tol_mm)
-    if np.sum(inl) < cfg.min_points:
+    n_inl = int(np.count_nonzero(inl))
+    if n_inl < cfg.min_points:
         return None
-    inlier_fraction = float(np.mean(inl))
+    inlier_fraction = n_inl / len(inl)  # np.mean of the flags, exactly
     plane_rms = float(np.sqrt(np.mean(((pts[inl] - origin) @ normal) ** 2)))
     pts, cam, ends = pts[inl], cam[inl], ends[inl]
     centred = pts - origin
@@ -393,7 +428,9 @@ def analyse_section(
             axis_s = -axis_s
     elif axis_s[0] < 0:
         axis_s = -axis_s
-    axis_r = np.cross(normal, axis_s)
+    # np.cross, written out (the same products and differences, without its general-shape overhead)
+    (n0, n1, n2), (a0, a1, a2) = normal.tolist(), axis_s.tolist()
+    axis_r = np.array([n1 * a2 - n2 * a1, n2 * a0 - n0 * a2, n0 * a1 - n1 * a0])
     if float(axis_r @ -origin) < 0:  # towards the cameras (the left camera sits at the origin)
         axis_r = -axis_r
     s = centred @ axis_s
@@ -422,22 +459,33 @@ def analyse_section(
             outside = res <= np.percentile(res[outside], 60.0)
     noise = cfg.noise_floor_mm
     coef = _polyfit(s[outside], r[outside], cfg.substrate_degree)
+    prev_near: NDArray[np.bool_] | None = None
+    height: FloatArray | None = None
     for _ in range(4):
         res = r - np.polyval(coef, s)
-        noise = max(1.4826 * _median(np.abs(res[outside] - _median(res[outside]))), cfg.noise_floor_mm)
+        res_out = res[outside]
+        noise = max(1.4826 * _median(np.abs(res_out - _median(res_out))), cfg.noise_floor_mm)
         near = np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm)
         if seeded:
             near &= outside
         else:
             outside = near
-        if np.sum(near) < 4:
+        if prev_near is not None and bool((near == prev_near).all()):
+            # the same points as the fit in hand came from: every further pass would repeat this one (the
+            # same line, residuals and noise), so the loop has its answer
+            height = res
+            break
+        if np.count_nonzero(near) < 4:
             break
         coef = _polyfit(s[near], r[near], cfg.substrate_degree)
-    height = r - np.polyval(coef, s)
+        prev_near = near
+    if height is None:
+        height = r - np.polyval(coef, s)
     # Nothing real lies under the substrate: points well below it are corner artefacts or mismatches
     # (expected near every toe, so they are dropped without a flag).
     above_floor = height >= -max(5.0 * noise, 0.03)
-    if np.sum(above_floor) >= cfg.min_points and not np.all(above_floor):
+    n_above = int(np.count_nonzero(above_floor))
+    if cfg.min_points <= n_above < len(above_floor):  # np.sum, not np.all
         s, r, pts, height = s[above_floor], r[above_floor], pts[above_floor], height[above_floor]
         cam, end_s = cam[above_floor], end_s[above_floor]
     if cfg.ghost_drop_mm > 0:
@@ -489,9 +537,19 @@ def analyse_section(
     long_gap_mm = max(cfg.long_gap_mm, cfg.long_gap_blurs * cfg.blur_mm)
     for outward, side_name in ((-1, "left"), (1, "right")):
         idx = np.arange(i_apex, -1, -1) if outward < 0 else np.arange(i_apex, len(s))
+        s_side, h_side = s[idx], height[idx]
+        # the flank's foot, found once for the flank fit and the gap search below
+        found = foot_index(
+            s_side,
+            h_side,
+            floor=2.0 * noise,
+            high=hi,
+            confirm_mm=cfg.foot_confirm_mm,
+            confirm_points=cfg.foot_confirm_points,
+        )
         toe = _flank_toe(
-            s[idx],
-            height[idx],
+            s_side,
+            h_side,
             low=lo,
             high=hi,
             floor=2.0 * noise,
@@ -501,21 +559,13 @@ def analyse_section(
             curvature_sigmas=cfg.curvature_sigmas,
             confirm_mm=cfg.foot_confirm_mm,
             confirm_points=cfg.foot_confirm_points,
+            foot=found,
         )
         bead_end = None
         # A stretch without stripe between the flank and the substrate (black glue's dark flank, a flank too
         # steep for the cameras, a laser shadow): the stripe resumes on the substrate at the bead's edge, so
         # that end of the gap is the toe (``substrate_end_toe``). The older rules are kept for comparison:
         # the seed (refined cascade points) clamped to the gap, or the flank's extrapolation.
-        s_side, h_side = s[idx], height[idx]
-        found = foot_index(
-            s_side,
-            h_side,
-            floor=2.0 * noise,
-            high=hi,
-            confirm_mm=cfg.foot_confirm_mm,
-            confirm_points=cfg.foot_confirm_points,
-        )
         foot_i = found if found is not None else len(s_side) - 1
         jumps = np.nonzero(np.abs(np.diff(s_side[: foot_i + 1])) > gap_mm)[0]  # gaps up to the foot only
         # the gap nearest the substrate (the last going outward) that spans a drop from flank to substrate
@@ -604,6 +654,14 @@ def analyse_section(
     return section
 
 
+@functools.lru_cache(maxsize=64)
+def _window_index(n: int, k: int) -> NDArray[np.intp]:
+    """Indices of the n - k + 1 windows of k consecutive values (one window per row)."""
+    out: NDArray[np.intp] = np.arange(n - k + 1)[:, None] + np.arange(k)[None, :]
+    out.setflags(write=False)
+    return out
+
+
 def _running_median(values: FloatArray, k: int) -> FloatArray:
     k = max(1, min(int(k), len(values)))
     k -= 1 - k % 2  # odd
@@ -612,7 +670,13 @@ def _running_median(values: FloatArray, k: int) -> FloatArray:
     vals = np.asarray(values, dtype=np.float64)
     n, half = len(vals), k // 2
     out: FloatArray = np.empty(n)
-    out[half : n - half] = np.median(np.lib.stride_tricks.sliding_window_view(vals, k), axis=1)
+    windows = vals[_window_index(n, k)]  # (n - k + 1) x k, as sliding_window_view lays them out
+    if np.isnan(vals).any():
+        out[half : n - half] = np.median(windows, axis=1)  # NaN windows give NaN
+    else:
+        # the median of an odd window is its middle order statistic: one partition per row, the same value
+        # as np.median (which partitions and averages that one element) at a third of the cost
+        out[half : n - half] = np.partition(windows, half, axis=1)[:, half]
     # the ends take the first and last full window's median: a replicated end point would outvote its
     # neighbours there (a glint at the end of a short crown became its top)
     out[:half] = out[half]
@@ -672,7 +736,7 @@ def apex_point(
             res = dw - np.polyval(qd, tw)
             scale = max(1.4826 * _median(np.abs(res[keep])), noise_mm)
             new = np.abs(res) <= clip_sigmas * scale
-            if np.sum(new) < 6 or np.array_equal(new, keep):
+            if np.count_nonzero(new) < 6 or bool((new == keep).all()):  # np.sum, np.array_equal
                 break
             keep = new
             qd = _polyfit(tw[keep], dw[keep], 2)

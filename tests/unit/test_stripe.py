@@ -589,3 +589,27 @@ def test_a_run_end_whose_only_stand_in_is_too_far_moves_no_centre() -> None:
     moved, target = _ends_to_move(curve, placed)
     assert moved.tolist() == [9]
     np.testing.assert_allclose(target, [[10.5, 0.0]], atol=1e-12)
+
+
+def test_continuations_from_the_step_1b_plane_points_equal_their_own_ray_plane_points(  # type: ignore[no-untyped-def]
+    pair, monkeypatch
+) -> None:
+    import station.measure.stripe as stripe_mod
+
+    rig, _ = synthetic_rig()
+    curve_l, curve_r = occluded_toe_pair(pair, 10.0)
+    plain = stripe_mod._own_run_continuations
+    calls: list[int] = []
+
+    def both(*args, **kwargs):  # type: ignore[no-untyped-def]
+        given = plain(*args, **kwargs)
+        kwargs.pop("on_plane_mm")
+        own = plain(*args, **kwargs)
+        assert np.array_equal(given[0], own[0])
+        np.testing.assert_allclose(given[1], own[1], rtol=0.0, atol=1e-12)
+        calls.append(len(own[0]))
+        return given
+
+    monkeypatch.setattr(stripe_mod, "_own_run_continuations", both)
+    triangulate_stripes(rig, curve_l, curve_r)
+    assert len(calls) == 2 and sum(calls) >= 3  # both cameras looked, and the occluded side added points

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from station.measure.toes import _median, _polyfit
+from station.measure.toes import _inverse_00, _median, _polyfit, _running_median, fit_plane, ghost_points
 
 
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
@@ -34,3 +34,84 @@ def test_polyfit_of_a_vertical_line_behaves_like_numpy() -> None:
 def test_median_equals_numpy(n: int) -> None:
     a = np.random.default_rng(n).normal(size=n)
     assert _median(a) == float(np.median(a))
+
+
+def _running_median_plain(values: np.ndarray, k: int) -> np.ndarray:
+    """The running median as np.median over sliding windows, the ends taking the first and last window's."""
+    k = max(1, min(k, len(values)))
+    k -= 1 - k % 2
+    if k <= 1:
+        return values.astype(np.float64)
+    half = k // 2
+    mid = np.median(np.lib.stride_tricks.sliding_window_view(values, k), axis=1)
+    return np.concatenate([np.full(half, mid[0]), mid, np.full(half, mid[-1])])
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5, 7, 8, 41])
+@pytest.mark.parametrize("n", [1, 4, 7, 60])
+def test_running_median_equals_numpy(n: int, k: int) -> None:
+    rng = np.random.default_rng(10 * n + k)
+    values = np.round(rng.normal(size=n), 1)  # ties too
+    assert np.array_equal(_running_median(values, k), _running_median_plain(values, k))
+    if n >= 7:
+        values[n // 2] = np.nan  # the windows over a NaN are NaN, as np.median makes them
+        assert np.array_equal(_running_median(values, k), _running_median_plain(values, k), equal_nan=True)
+
+
+def _ghost_points_plain(s: np.ndarray, h: np.ndarray, reach_mm: float, drop_mm: float) -> np.ndarray:
+    n = len(s)
+    out = np.zeros(n, dtype=bool)
+    for i in range(n):
+        left = h[(s >= s[i] - reach_mm) & (np.arange(n) < i)]
+        right = h[(s <= s[i] + reach_mm) & (np.arange(n) > i)]
+        out[i] = (
+            len(left) > 0 and len(right) > 0 and left.max() > h[i] + drop_mm and right.max() > h[i] + drop_mm
+        )
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_ghost_points_equal_a_point_by_point_search(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 80))
+    s = np.sort(np.round(rng.uniform(0.0, 3.0, n), 1 + seed % 2))  # repeated s when rounded coarsely
+    h = rng.normal(size=n)
+    reach, drop = float(rng.uniform(0.05, 0.6)), float(rng.uniform(0.0, 1.0))
+    got = ghost_points(s, h, reach_mm=reach, drop_mm=drop)
+    assert np.array_equal(got, _ghost_points_plain(s, h, reach, drop))
+
+
+def test_ghost_points_finds_a_reflection_under_the_profile() -> None:
+    s = np.linspace(0.0, 1.0, 21)
+    h = np.ones(21)
+    h[10] = 0.0
+    got = ghost_points(s, h, reach_mm=0.1, drop_mm=0.5)
+    assert got[10] and np.count_nonzero(got) == 1
+
+
+def test_inverse_00_equals_pinv() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        h = rng.uniform(0.0, 1.0, 30)
+        design = np.column_stack([h**2, h, np.ones(30)])
+        m = design.T @ design
+        assert _inverse_00(m) == pytest.approx(float(np.linalg.pinv(m)[0, 0]), rel=1e-9)
+    singular = np.ones((3, 3))
+    assert _inverse_00(singular) == float(np.linalg.pinv(singular)[0, 0])
+
+
+def test_fit_plane_equals_the_plain_refit() -> None:
+    rng = np.random.default_rng(5)
+    pts = np.column_stack([rng.uniform(-5, 5, 300), rng.uniform(-1, 1, 300), rng.normal(0.0, 0.01, 300)])
+    pts[:20, 2] += 0.5  # outliers
+    inl = np.ones(len(pts), dtype=bool)
+    for _ in range(3):
+        origin = pts[inl].mean(axis=0)
+        normal = np.linalg.svd(pts[inl] - origin, full_matrices=False)[2][2]
+        new = np.abs((pts - origin) @ normal) <= 0.05
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    got_origin, got_normal, got_inl = fit_plane(pts, 0.05)
+    assert np.array_equal(got_origin, origin) and np.array_equal(got_normal, normal)
+    assert np.array_equal(got_inl, inl) and not got_inl[:20].any()
