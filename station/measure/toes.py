@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from station.geometry import FloatArray
 from station.measure.bead import A, B, C, D, E
+from station.measure.stripe import median_f64
 
 
 @dataclass(frozen=True)
@@ -153,17 +154,6 @@ def _polyfit(x: FloatArray, y: FloatArray, degree: int) -> FloatArray:
         return out
     c0 += ym
     return np.array([c2, c1 - 2.0 * c2 * xm, c2 * xm * xm - c1 * xm + c0])
-
-
-def _median(a: FloatArray) -> float:
-    """``float(np.median(a))`` of a non-empty 1-D array without NaN (the same value), by one partition."""
-    flat = np.asarray(a, dtype=np.float64).ravel()
-    n = int(flat.size)
-    k = n // 2
-    part = np.partition(flat, k)
-    if n % 2:
-        return float(part[k])
-    return float((part[:k].max() + part[k]) / 2.0)  # rank k - 1: the largest below rank k
 
 
 def _inverse_00(m: FloatArray) -> float:
@@ -464,7 +454,7 @@ def analyse_section(
     for _ in range(4):
         res = r - np.polyval(coef, s)
         res_out = res[outside]
-        noise = max(1.4826 * _median(np.abs(res_out - _median(res_out))), cfg.noise_floor_mm)
+        noise = max(1.4826 * median_f64(np.abs(res_out - median_f64(res_out))), cfg.noise_floor_mm)
         near = np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm)
         if seeded:
             near &= outside
@@ -505,7 +495,7 @@ def analyse_section(
         # too) can outweigh the crown in a short moving average and become the apex of nothing. A running
         # median over apex_zone_mm of stripe cannot be won by a cluster narrower than half of it: it finds
         # the bead, and the apex is the moving average's top within apex_zone_reach_mm of it.
-        spacing = max(_median(np.diff(s)), 1e-6)
+        spacing = max(median_f64(np.diff(s)), 1e-6)
         k_zone = int(np.clip(round(cfg.apex_zone_mm / spacing), 5, 41))
         i_zone = int(np.argmax(_running_median(height, k_zone)))
         around = np.nonzero(np.abs(s - s[i_zone]) <= cfg.apex_zone_reach_mm)[0]
@@ -734,7 +724,7 @@ def apex_point(
         qd = _polyfit(tw, dw, 2)
         for _ in range(4):
             res = dw - np.polyval(qd, tw)
-            scale = max(1.4826 * _median(np.abs(res[keep])), noise_mm)
+            scale = max(1.4826 * median_f64(np.abs(res[keep])), noise_mm)
             new = np.abs(res) <= clip_sigmas * scale
             if np.count_nonzero(new) < 6 or bool((new == keep).all()):  # np.sum, np.array_equal
                 break

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from station.measure.toes import _inverse_00, _median, _polyfit, _running_median, fit_plane, ghost_points
+from station.measure.stripe import median_f64
+from station.measure.toes import _inverse_00, _polyfit, _running_median, fit_plane, ghost_points
 
 
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
@@ -33,7 +34,7 @@ def test_polyfit_of_a_vertical_line_behaves_like_numpy() -> None:
 @pytest.mark.parametrize("n", [1, 2, 5, 6, 101])
 def test_median_equals_numpy(n: int) -> None:
     a = np.random.default_rng(n).normal(size=n)
-    assert _median(a) == float(np.median(a))
+    assert median_f64(a) == float(np.median(a))
 
 
 def _running_median_plain(values: np.ndarray, k: int) -> np.ndarray:
