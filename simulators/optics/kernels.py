@@ -995,36 +995,6 @@ def bilinear_splat(
     return _BILINEAR_SPLAT(p, e, int(x0), int(y0), int(k), int(bwl), int(bhl))
 
 
-# ------------------------------------------------------------------------------------ texel maps
-# ``render._textured_in_bands`` wraps interpolated texel coordinates into one texture tile per pixel:
-# ``f - floor(f * (1 / n)) * n`` in float32, four numpy passes per map; this is the same float32 operations
-# per pixel in one pass over a band's remapped channels.
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _wrap_texel_maps(
-    res: NDArray[np.float32], inv_n: np.float32, n: np.float32
-) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    rows, cols = res.shape[0], res.shape[1]
-    mu = np.empty((rows, cols), np.float32)
-    mv = np.empty((rows, cols), np.float32)
-    for r in range(rows):
-        for c in range(cols):
-            fu = res[r, c, 1]
-            fv = res[r, c, 2]
-            mu[r, c] = fu - np.floor(fu * inv_n) * n
-            mv[r, c] = fv - np.floor(fv * inv_n) * n
-    return mu, mv
-
-
-_WRAP_TEXEL_MAPS = cast(Callable[..., tuple[NDArray[np.float32], NDArray[np.float32]]], _wrap_texel_maps)
-
-
-def wrap_texel_maps(res: NDArray[np.float32], n_tex: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Channels 1 and 2 of ``res`` (rows x cols x 4 float32) wrapped into [0, n_tex): (mu, mv)."""
-    return _WRAP_TEXEL_MAPS(res, np.float32(1.0 / n_tex), np.float32(n_tex))
-
-
 def warm_up() -> None:
     """Compile (or load from numba's cache) every entry point now, on tiny inputs of the real types.
 
@@ -1051,7 +1021,6 @@ def warm_up() -> None:
     one = np.ones((1, 1), np.float32)
     noise_dn(one, one, (0, 0, one), 2.0, 1.0, np.zeros((1, 1), np.uint16), np.zeros(4, np.float32), 1.0, one)
     bilinear_splat(np.zeros((1, 2)), np.ones(1), 0, 0, 1, 2, 2)
-    wrap_texel_maps(np.zeros((1, 1, 4), np.float32), 512)
     glue_parallax(x, x, (x, x, x), tables, 0.05)
     glue_slopes(x, x, x, tables, 0.05, 1e-3)
     warm_up_bands()
@@ -1060,15 +1029,16 @@ def warm_up() -> None:
 # ------------------------------------------------------------------------------ textured ambient band
 # ``render._textured_in_bands`` per band of the half-resolution image: the remapped grid channels (value,
 # texel u, texel v, light field) -> wrapped texel maps, the field, then value x texture. The same float32
-# operations as its numpy steps (``_wrap_texel_maps``' formula; ``(tex - 1) + 1`` and the product), in two
-# passes that read the remapped band once each and keep the GIL free in between.
+# operations as its numpy steps (``render._wrapped_texel_maps``: ``f - floor(f * (1 / n)) * n``;
+# ``(tex - 1) + 1`` and the product), in two passes that read the remapped band once each and keep the
+# GIL free in between.
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _texel_band(
     res: NDArray[np.float32], inv_n: np.float32, n: np.float32, field: NDArray[np.float32]
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Wrapped maps of channels 1 and 2 (``_wrap_texel_maps``); channel 3 is copied into ``field``."""
+    """Wrapped maps of channels 1 and 2 (``render._wrapped_texel_maps``); channel 3 is copied to ``field``."""
     rows, cols = res.shape[0], res.shape[1]
     mu = np.empty((rows, cols), np.float32)
     mv = np.empty((rows, cols), np.float32)

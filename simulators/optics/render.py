@@ -685,11 +685,7 @@ def _textured_in_bands(
 
 def _wrapped_texel_maps(res: F32, n_tex: int) -> tuple[F32, F32]:
     """Channels 1 and 2 (texel u, v) of a remapped band wrapped into one tile: ``f - floor(f / n) * n``
-    in float32 (the compiled kernel when numba is installed; the numpy passes are its reference)."""
-    if height_field_backend() == "numba":
-        from simulators.optics.kernels import wrap_texel_maps
-
-        return wrap_texel_maps(np.ascontiguousarray(res), n_tex)
+    in float32 (the numpy steps; ``kernels.texel_band`` does the same in one compiled pass)."""
     maps = []
     for f in (res[..., 1], res[..., 2]):
         tiles = f * np.float32(1.0 / n_tex)

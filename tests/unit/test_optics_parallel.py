@@ -136,7 +136,6 @@ def test_the_kernels_release_the_gil() -> None:
         kernels._glue_parallax,
         kernels._glue_slopes,
         kernels._bilinear_splat,
-        kernels._wrap_texel_maps,
         kernels._texel_band,
         kernels._shade_band,
         kernels._nearest_level,
@@ -175,11 +174,10 @@ def test_the_compiled_bilinear_splat_equals_the_bincount_reference(backends: Non
 
 def test_the_compiled_texel_wrap_equals_the_numpy_passes(backends: None) -> None:
     res = np.random.default_rng(2).uniform(-3000.0, 3000.0, (64, 80, 4)).astype(np.float32)
-    set_height_field_backend("numba")
-    mu, mv = render._wrapped_texel_maps(res, 512)
-    set_height_field_backend("numpy")
+    field = np.empty((64, 80), np.float32)
+    mu, mv = kernels.texel_band(res, 512, field)
     ru, rv = render._wrapped_texel_maps(res, 512)
-    assert np.array_equal(mu, ru) and np.array_equal(mv, rv)
+    assert np.array_equal(mu, ru) and np.array_equal(mv, rv) and np.array_equal(field, res[..., 3])
     assert float(mu.min()) >= 0.0 and float(mu.max()) <= 512.0
 
 
