@@ -791,11 +791,7 @@ class IdealRig(StereoRig):
             r_t = self.R.T
             centre = -r_t @ self.T
             dirs = np.column_stack([xn, yn, np.ones(len(p))]) @ r_t.T
-        denom = dirs @ normal
-        denom = np.where(np.abs(denom) < 1e-9, 1e-9, denom)
-        t = ((origin - centre) @ normal) / denom
-        out: FloatArray = centre[None, :] + t[:, None] * dirs
-        return out
+        return _plane_hits(centre, dirs, origin, normal)
 
 
 def _solve_sym3(m: FloatArray, v: FloatArray) -> FloatArray:
@@ -1103,6 +1099,11 @@ def ray_plane_points(
         r_t = rig.R.T
         centre = -r_t @ rig.T
         dirs = rays @ r_t.T
+    return _plane_hits(centre, dirs, origin, normal)
+
+
+def _plane_hits(centre: FloatArray, dirs: FloatArray, origin: FloatArray, normal: FloatArray) -> FloatArray:
+    """Where the rays from ``centre`` along ``dirs`` meet the plane (near-parallel rays kept finite)."""
     denom = dirs @ normal
     denom = np.where(np.abs(denom) < 1e-9, 1e-9, denom)
     t = ((origin - centre) @ normal) / denom
