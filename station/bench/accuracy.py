@@ -9,7 +9,11 @@ bench seed, measured by every method, and compared with the renderer's exact gro
 - ``full-stripe``: the full-stripe reconstruction in the manner of Mao et al. (no detector).
 
 Repeatability re-renders the same bead (same world and pose) with fresh noise and reports the pooled
-standard deviation; %GRR = 6 sigma / (USL - LSL) for a +/- 1 mm tolerance. MT is the median CPU time of
+standard deviation; %GRR = 6 sigma / (USL - LSL) for a +/- 1 mm tolerance. The default study is 30 beads
+x 3 trials per glue: a few beads with a wide spread make most of a pooled variance, and with 5 or 10 beads
+one glue's figure moved by up to a factor of two between bead sets (AIAG's 10 parts are a minimum for
+studies that cost real parts). Every bead's values are in the document (``repeat_beads``), widest spread
+first, so the beads that make the figure can be rendered again and looked at. MT is the median CPU time of
 the measuring thread for one stereo pair through the method, everything pinned to one thread (cv2 and
 onnxruntime), so a busy shared machine does not inflate it; the median wall time is reported beside it.
 """
@@ -190,12 +194,17 @@ def run_accuracy(
     stereo_file: str | None = None,
     model_dir: str | None = None,
     repeats: int = 3,
-    repeat_sections: int = 5,
+    repeat_sections: int = 30,
     fallback_sigma_px: float = 1.5,
     stand_in: bool = False,
+    effects: dict[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Render ``n`` sections (glues in turn), measure them with every method, and tabulate."""
+    """Render ``n`` sections (glues in turn), measure them with every method, and tabulate.
+
+    ``effects`` changes image-formation settings (``simulators.optics.Effects`` fields, e.g. speckle off)
+    for the test set and the repeatability study alike: an error budget, which effect costs how much.
+    """
     import cv2
 
     from simulators.optics import (
@@ -205,6 +214,8 @@ def run_accuracy(
         render_pair_at,
         render_random_section,
     )
+
+    cfg = SectionConfig(effects=bench_effects(effects or {}))
 
     cv2.setNumThreads(1)
     for m in methods:
@@ -252,7 +263,7 @@ def run_accuracy(
     for i in range(n):
         glue = glues[i % len(glues)]
         try:
-            pair = render_random_section(pair_seed(seed, i), glue=glue, bead_present=True)
+            pair = render_random_section(pair_seed(seed, i), glue=glue, bead_present=True, config=cfg)
         except Exception as exc:  # a renderer bug must not end a long run; it is counted and reported
             render_errors.append(f"section {i}: {type(exc).__name__}: {exc}")
             continue
@@ -280,7 +291,7 @@ def run_accuracy(
 
     # --- repeatability: the same bead, fresh noise
     repeat: dict[tuple[str, str, str], list[float]] = {}
-    cfg = SectionConfig()
+    repeat_beads: list[dict[str, Any]] = []
     for j in range(repeat_sections * len(glues) if repeats >= 2 else 0):
         glue = glues[j % len(glues)]
         sec_seed = pair_seed(seed, n + j)
@@ -314,6 +325,8 @@ def run_accuracy(
         for (m, metric), v in values.items():
             if len(v) >= 2:
                 repeat.setdefault((glue, m, metric), []).append(float(np.var(v, ddof=1)))
+        if values:
+            repeat_beads.append(_repeat_bead(j, glue, sec_seed, pair.truth, repeats, values))
     if progress is not None:
         progress(f"done in {time.perf_counter() - t_start:.0f} s")
     rows = tabulate(samples, methods, glues, repeat)
@@ -327,11 +340,68 @@ def run_accuracy(
         "n_skipped_no_complete_section": skipped,
         "render_errors": render_errors,
         "seed": seed,
+        "effects": dict(effects or {}),
         "repeats": repeats,
         "repeat_sections_per_glue": repeat_sections,
         "paper": {k: list(v) for k, v in PAPER.items()},
         "rows": rows,
+        "repeat_beads": sorted(repeat_beads, key=_spread_key, reverse=True),
     }
+
+
+def _repeat_bead(
+    j: int,
+    glue: str,
+    sec_seed: int,
+    truth: dict[str, Any],
+    repeats: int,
+    values: dict[tuple[str, str], list[float]],
+) -> dict[str, Any]:
+    """One bead of the repeatability study: its seed, truth and every method's values (mm) and spread.
+
+    ``render_seed`` re-creates it: ``random_section_scene(render_seed, glue=glue, bead_present=True)``,
+    then ``render_pair_at(..., np.random.default_rng([render_seed, k + 1]))`` for trial k.
+    """
+    doc: dict[str, Any] = {
+        "bead": j,
+        "glue": glue,
+        "render_seed": int(sec_seed),
+        "trials": repeats,
+        "truth_width_mm": truth.get("width_mm"),
+        "truth_height_mm": truth.get("height_mm"),
+        "methods": {},
+    }
+    for (m, metric), v in sorted(values.items()):
+        entry = doc["methods"].setdefault(m, {})
+        entry[f"{metric}_mm"] = [float(x) for x in v]
+        entry[f"{metric}_sigma_mm"] = float(np.std(v, ddof=1)) if len(v) >= 2 else None
+        entry["measured"] = len(v)
+    return doc
+
+
+def _spread_key(bead: dict[str, Any]) -> float:
+    """The bead's width spread for ``ours`` (else any method), for the widest-first order."""
+    methods: dict[str, dict[str, Any]] = bead["methods"]
+    entry: dict[str, Any] = methods.get("ours") or next(iter(methods.values()), {})
+    sigma = entry.get("width_sigma_mm")
+    return -1.0 if sigma is None else float(sigma)
+
+
+def bench_effects(overrides: dict[str, Any]) -> Any:
+    """The renderer's effects with ``overrides`` applied, validated (a clear error names the field)."""
+    from pydantic import ValidationError
+
+    from simulators.optics import Effects
+
+    try:
+        return Effects(**overrides)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors(include_url=False)
+        )
+        raise ConfigError(
+            f"--effects: {problems} (fields of simulators.optics.Effects: {', '.join(Effects.model_fields)})"
+        ) from exc
 
 
 def _truth_value(truth: dict[str, Any], metric: str) -> float:
@@ -398,7 +468,12 @@ def format_table(doc: dict[str, Any]) -> str:
     lines = [
         f"machine: {doc['machine']['cpu']} ({doc['machine']['logical_cpus']} logical CPUs), one thread; "
         f"detector: {doc['detector']}; calibration: {doc['calibration']}; "
-        f"{doc['n_measured_sections']} sections, seed {doc['seed']}",
+        f"{doc['n_measured_sections']} sections, seed {doc['seed']}"
+        + (
+            "; effects changed: " + ", ".join(f"{k}={v}" for k, v in doc["effects"].items())
+            if doc.get("effects")
+            else ""
+        ),
         "",
         "| glue | method | metric | n | missed | MAE mm | MRE % | p95 mm | MT ms (CPU) | wall ms "
         "| sigma_rep mm | %GRR |",
@@ -417,4 +492,28 @@ def format_table(doc: dict[str, Any]) -> str:
         f"| paper | MTCNN + refinement | width, height | - | - | {p['mae_mm'][0]}-{p['mae_mm'][1]} | "
         f"{p['mre_pct'][0]}-{p['mre_pct'][1]} | - | {p['mt_ms'][0]:.0f}-{p['mt_ms'][1]:.0f} | - | - | - |"
     )
+    lines.extend(_widest_spread(doc.get("repeat_beads") or []))
     return "\n".join(lines)
+
+
+def _widest_spread(beads: Sequence[dict[str, Any]], per_glue: int = 3) -> list[str]:
+    """The beads with the widest width spread of ``ours`` per glue: where the repeatability goes."""
+    out: list[str] = []
+    for glue in GLUES:
+        mine = [b for b in beads if b["glue"] == glue and "ours" in b["methods"]][:per_glue]
+        if not mine:
+            continue
+        if not out:
+            out += ["", "widest width spread of `ours` (bead, render seed, truth, trials):"]
+        for b in mine:
+            e = b["methods"]["ours"]
+            sigma = e.get("width_sigma_mm")
+            trials = ", ".join(f"{v:.3f}" for v in e.get("width_mm", []))
+            missed = b["trials"] - int(e.get("measured", 0))
+            out.append(
+                f"  {glue} bead {b['bead']} seed {b['render_seed']}: truth {b['truth_width_mm']:.3f} mm, "
+                f"trials {trials}"
+                + ("" if sigma is None else f", sigma {sigma:.3f} mm")
+                + (f", {missed} not measured" if missed else "")
+            )
+    return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 from station.cli._output import emit_json
 
@@ -30,6 +31,7 @@ def _accuracy(args: argparse.Namespace) -> int:
         repeat_sections=args.repeat_sections,
         fallback_sigma_px=args.stand_in if args.stand_in is not None else 1.5,
         stand_in=args.stand_in is not None,
+        effects=_effects(args.effects),
         progress=progress,
     )
     if args.json:
@@ -37,6 +39,21 @@ def _accuracy(args: argparse.Namespace) -> int:
     else:
         print(format_table(doc))
     return 0
+
+
+def _effects(items: list[str] | None) -> dict[str, Any]:
+    """``NAME=VALUE`` pairs (YAML scalars: true, 0.2, ...) -> a dict of Effects overrides."""
+    import yaml
+
+    from station.errors import ConfigError
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ConfigError(f"--effects: expected NAME=VALUE (e.g. speckle=false), got {item!r}")
+        out[name.strip()] = yaml.safe_load(value)
+    return out
 
 
 def _speed(args: argparse.Namespace) -> int:
@@ -131,7 +148,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="use the perturbed-truth stand-in (true key points + SIGMA_PX noise) instead of the cascade",
     )
     acc.add_argument("--repeats", type=int, default=3, help="re-renders per bead for repeatability")
-    acc.add_argument("--repeat-sections", type=int, default=5, help="beads per glue for repeatability")
+    acc.add_argument(
+        "--repeat-sections", type=int, default=30, help="beads per glue for repeatability (default 30)"
+    )
+    acc.add_argument(
+        "--effects",
+        nargs="+",
+        metavar="NAME=VALUE",
+        help="change image-formation effects for an error budget, e.g. speckle=false exposure_jitter=0 "
+        "(fields of simulators.optics.Effects)",
+    )
     acc.add_argument("--json", action="store_true", help="print one JSON document")
     acc.add_argument("--quiet", action="store_true", help="no progress on stderr")
     acc.set_defaults(handler=_accuracy)

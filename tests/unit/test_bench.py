@@ -56,6 +56,19 @@ def test_tiny_bench_run_renders_measures_and_formats() -> None:
     json.dumps(doc)
     text = format_table(doc)
     assert "| paper |" in text and "| white | ours | width |" in text
+    # the repeatability study's bead is recorded with what re-creates it, and its spread is the table's
+    (bead,) = doc["repeat_beads"]
+    ours = bead["methods"]["ours"]
+    row = next(r for r in doc["rows"] if (r["glue"], r["method"], r["metric"]) == ("white", "ours", "width"))
+    if ours["measured"] >= 2:
+        assert ours["width_sigma_mm"] == pytest.approx(float(np.std(ours["width_mm"], ddof=1)))
+        assert row["sigma_repeat_mm"] == pytest.approx(ours["width_sigma_mm"])
+        assert f"white bead 0 seed {bead['render_seed']}" in text
+    from simulators.optics import random_section_scene, render_pair_at
+
+    world, cam2base, rig, _, _ = random_section_scene(bead["render_seed"], glue="white", bead_present=True)
+    again = render_pair_at(world, cam2base, rig, np.random.default_rng([bead["render_seed"], 1]))
+    assert again.truth["width_mm"] == pytest.approx(bead["truth_width_mm"])
 
 
 def test_bench_refuses_unknown_names_and_a_missing_estimate() -> None:
@@ -78,3 +91,48 @@ def test_cli_reports_a_bad_model_dir(tmp_path, capsys: pytest.CaptureFixture[str
     code = main(["bench", "accuracy", "--n", "1", "--models", str(tmp_path), "--quiet", "--json"])
     assert code == 2
     assert "pnet.onnx" in capsys.readouterr().err
+
+
+def test_effects_reach_every_render_of_the_bench_and_bad_ones_are_named(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import simulators.optics as optics
+
+    seen: list[object] = []
+    real_section, real_pair = optics.render_random_section, optics.render_pair_at
+
+    def section(*args: object, **kwargs: object) -> object:
+        seen.append(kwargs["config"].effects)  # type: ignore[attr-defined]
+        return real_section(*args, **kwargs)  # type: ignore[arg-type]
+
+    def pair_at(*args: object, **kwargs: object) -> object:
+        seen.append(kwargs["effects"])
+        return real_pair(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(optics, "render_random_section", section)
+    monkeypatch.setattr(optics, "render_pair_at", pair_at)
+    doc = run_accuracy(
+        1,
+        5,
+        glues=("black",),
+        methods=("ours",),
+        repeats=2,
+        repeat_sections=1,
+        effects={"speckle": False, "exposure_jitter": 0.0},
+    )
+    assert len(seen) == 3  # the test section and both trials of the repeat bead
+    assert all(not e.speckle and e.exposure_jitter == 0.0 and e.shot_noise for e in seen)  # type: ignore[attr-defined]
+    assert doc["effects"] == {"speckle": False, "exposure_jitter": 0.0}
+    assert "effects changed: speckle=False, exposure_jitter=0.0" in format_table(doc)
+    with pytest.raises(ConfigError, match="spekle"):
+        run_accuracy(1, 5, effects={"spekle": False})
+    with pytest.raises(ConfigError, match="speckle_contrast"):
+        run_accuracy(1, 5, effects={"speckle_contrast": 2.0})
+
+
+def test_cli_effects_are_name_value_pairs() -> None:
+    from station.cli.bench import _effects
+
+    assert _effects(["speckle=false", "speckle_contrast=0.2"]) == {"speckle": False, "speckle_contrast": 0.2}
+    with pytest.raises(ConfigError, match="NAME=VALUE"):
+        _effects(["speckle"])
