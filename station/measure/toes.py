@@ -58,6 +58,9 @@ class ToeSettings:
     gap_camera_steps: float = 4.0
     gap_run_end_steps: float = 8.0
     steep_landing: bool = True  # a flank that drops through the fit band between two samples lands at its toe
+    # ... also when it drops through all but the lowest this fraction of the band: what follows is its foot,
+    # or a low tail along the substrate (blooming beside a saturated stripe), not a flank to extrapolate
+    steep_drop_fraction: float = 0.3
     exclusion_blurs: float = 1.5  # flank points nearer the toe than this many blurs are rounded by the blur
     min_side_mm: float = 0.4  # a substrate side shorter than this is "not visible"
     noise_floor_mm: float = 0.004
@@ -230,6 +233,7 @@ def _flank_toe(
     blur_mm: float,
     exclusion_blurs: float = 3.0,
     landing: bool = False,
+    drop_fraction: float = 0.0,
     curvature_sigmas: float = 5.0,
     confirm_mm: float = 0.0,
     confirm_points: int = 3,
@@ -244,6 +248,12 @@ def _flank_toe(
     and ``high`` that lies farther than that from the current toe estimate, and extrapolated to h = 0; the
     estimate is iterated from the foot. The toe stays between the fitted band and the foot. ``foot`` is
     :func:`foot_index` of these arguments when the caller has it already ("search": find it here).
+
+    With ``landing``, a flank too steep to sample lands at its toe: when no point lies in the band, and when
+    the flank drops from above the band to its lowest ``drop_fraction`` between two samples. In the second
+    case the points left in the band are a low tail along the substrate (blooming beside a saturated stripe
+    made one, 0.05-0.2 mm high and 0.5 mm long, on 1 of 3 renders of a bead), and a line through them put
+    the toe at the tail's end, 0.5 mm out.
     """
     if isinstance(foot, str):
         found = foot_index(s, h, floor=floor, high=high, confirm_mm=confirm_mm, confirm_points=confirm_points)
@@ -257,6 +267,8 @@ def _flank_toe(
     start = int(tops[-1]) + 1 if len(tops) else 0
     flank = np.arange(start, foot)
     flank = flank[h[flank] >= low]
+    if landing and len(flank) >= 2 and float(h[flank].max()) < low + drop_fraction * (high - low):
+        return float(s[flank[0]])  # where the steep drop lands
     if len(flank) < 2 and landing:
         # The flank drops from above the band to (almost) the substrate between two samples: too steep to
         # sample (as in a gap), so the toe is where the stripe lands on the substrate.
@@ -546,6 +558,7 @@ def analyse_section(
             blur_mm=cfg.blur_mm,
             exclusion_blurs=cfg.exclusion_blurs,
             landing=cfg.steep_landing,
+            drop_fraction=cfg.steep_drop_fraction,
             curvature_sigmas=cfg.curvature_sigmas,
             confirm_mm=cfg.foot_confirm_mm,
             confirm_points=cfg.foot_confirm_points,

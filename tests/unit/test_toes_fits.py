@@ -116,3 +116,27 @@ def test_fit_plane_equals_the_plain_refit() -> None:
     got_origin, got_normal, got_inl = fit_plane(pts, 0.05)
     assert np.array_equal(got_origin, origin) and np.array_equal(got_normal, normal)
     assert np.array_equal(got_inl, inl) and not got_inl[:20].any()
+
+
+def _steep_drop_onto_a_tail() -> tuple[np.ndarray, np.ndarray]:
+    """One side from the apex outwards, sampled every 0.06 mm: the bead 2.4 mm high up to s = 0.54, the
+    drop to the substrate between two samples, then a low tail along it (0.2 mm at s = 0.6 falling to 0 at
+    s = 1.27) and the substrate."""
+    s = np.arange(0.0, 3.0, 0.06)
+    h = np.where(s < 0.57, 2.4, np.maximum(0.2 - 0.3 * (s - 0.6), 0.0))
+    return s, h
+
+
+def test_a_steep_drop_onto_a_low_tail_lands_at_its_toe_and_a_sampled_flank_is_fitted() -> None:
+    from station.measure.toes import _flank_toe
+
+    kw = dict(low=0.06, high=0.96, floor=0.02, blur_mm=0.08, exclusion_blurs=1.5, landing=True)
+    s, h = _steep_drop_onto_a_tail()
+    # without the rule the line through the tail lands at its foot, 0.6 mm out
+    assert _flank_toe(s, h, **kw) == pytest.approx(1.2, abs=0.07)  # type: ignore[arg-type]
+    assert _flank_toe(s, h, drop_fraction=0.3, **kw) == pytest.approx(0.6)  # type: ignore[arg-type]
+    # a flank with samples across the band is fitted and extrapolated as before, whatever the setting
+    s2 = np.arange(0.0, 3.0, 0.02)
+    h2 = np.maximum(2.4 * (1.0 - s2), 0.0)
+    for frac in (0.0, 0.3):
+        assert _flank_toe(s2, h2, drop_fraction=frac, **kw) == pytest.approx(1.0, abs=0.02)  # type: ignore[arg-type]
