@@ -9,7 +9,7 @@ import tempfile
 from pathlib import Path
 
 from station.cli._output import emit_json
-from station.errors import ConfigError, ErrorCode, StationError
+from station.errors import ConfigError, ErrorCode, InputError, StationError
 
 
 def _stage_ints(values: list[int], what: str) -> dict[str, int]:
@@ -27,6 +27,8 @@ def _mtcnn(args: argparse.Namespace) -> int:
         raise StationError(
             f"training needs the 'train' extra (torch, onnx): {exc}", code=ErrorCode.CONFIG
         ) from exc
+    if not 0.0 <= args.landmark_reach <= 1.0:
+        raise InputError(f"--landmark-reach must lie in [0, 1] crop sides, got {args.landmark_reach}")
     work = Path(args.work_dir) if args.work_dir else Path(tempfile.mkdtemp(prefix="mtcnn-train-"))
     config = TrainConfig(
         out_dir=Path(args.out),
@@ -42,6 +44,7 @@ def _mtcnn(args: argparse.Namespace) -> int:
         min_size_px=args.min_size,
         thresholds=tuple(args.thresholds),
         threads=args.threads,
+        landmark_reach=args.landmark_reach,
         command="station " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
     )
     provenance = train_cascade(config)
@@ -84,5 +87,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     m.add_argument("--eval-pairs", type=int, default=100, help="held-out pairs rendered for the report")
     m.add_argument("--eval-seed", type=int, default=900_000, help="first seed of the held-out pairs")
     m.add_argument("--threads", type=int, default=2, help="torch threads")
+    m.add_argument(
+        "--landmark-reach",
+        type=float,
+        default=0.0,
+        help="landmark samples may have key points this many crop sides outside the crop (0: all inside)",
+    )
     m.add_argument("--json", action="store_true", help="print the provenance document")
     m.set_defaults(handler=_mtcnn)

@@ -80,6 +80,9 @@ class TrainConfig:
     thresholds: tuple[float, float, float] = (0.6, 0.7, 0.7)
     threads: int = 2
     command: str = ""
+    # landmark samples may have key points this many crop sides outside the crop (samples.landmarks_inside),
+    # and R-Net / O-Net also take them from the mined boxes, the crops the cascade really feeds them
+    landmark_reach: float = 0.0
 
 
 def default_renderer() -> Renderer:
@@ -158,6 +161,8 @@ class StageCache:
             "min_size_px": min_size_px,
             "upstream": upstream,
         }
+        if config.landmark_reach:  # absent when 0: the keys of earlier runs stay valid
+            doc["landmark_reach"] = config.landmark_reach
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
     def restore(self, stage: str, key: str, models_dir: Path) -> dict[str, Any] | None:
@@ -223,8 +228,11 @@ def stage_samples(
     min_side_px: float,
     cascade: Cascade | None,
     tick: Callable[[], None],
+    landmark_reach: float = 0.0,
 ) -> SampleSet:
-    """Patches for one stage: P-Net from random squares; R/O-Net mined from ``cascade`` then topped up."""
+    """Patches for one stage: P-Net from random squares; R/O-Net mined from ``cascade`` then topped up.
+
+    With ``landmark_reach`` > 0 the mined boxes give landmark samples too (see TrainConfig)."""
     rng = np.random.default_rng(seed)
     size = STAGE_SIZE_PX[stage]
     quota = quotas(total, len(items))
@@ -237,12 +245,13 @@ def stage_samples(
                 boxes = fix_boxes(cascade.stage2(image, boxes))
             boxes = boxes[:, :4]
             boxes = boxes[(boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])]
-            mined = select(boxes, truth, {k: v for k, v in quota.items() if k != "landmark"}, rng)
+            wanted = quota if landmark_reach > 0 else {k: v for k, v in quota.items() if k != "landmark"}
+            mined = select(boxes, truth, wanted, rng, landmark_reach)
             chosen.update(mined)
         remaining = {k: quota[k] - chosen[k].shape[0] for k in quota}
         if any(v > 0 for v in remaining.values()):
             candidates = random_candidates(image, truth, rng, 200, min_side_px)
-            extra = select(candidates, truth, remaining, rng)
+            extra = select(candidates, truth, remaining, rng, landmark_reach)
             chosen = {k: np.concatenate([chosen[k], extra[k]]) for k in quota}
         parts.append(cut(image, chosen, truth, size))
         tick()
@@ -307,6 +316,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
                 min_size,
                 cascade,
                 lambda task=task: progress.advance(task),  # type: ignore[misc]
+                config.landmark_reach,
             )
             timings[f"{stage}_samples_s"] = time.perf_counter() - t0
             (config.work_dir / "patches").mkdir(exist_ok=True)
@@ -387,6 +397,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
         "eval_seed": config.eval_seed,
         "lr": config.lr,
         "batch_size": config.batch_size,
+        "landmark_reach": config.landmark_reach,
         "threads": config.threads,
         "cascade": settings,
         "render_failures": render_failures,

@@ -172,12 +172,17 @@ def label_by_iou(boxes_matlab: np.ndarray, truth: Truth) -> np.ndarray:
     return labels
 
 
-def landmarks_inside(boxes_matlab: np.ndarray, truth: Truth) -> np.ndarray:
-    """True where all five key points fall strictly inside the crop (landmark samples need that)."""
+def landmarks_inside(boxes_matlab: np.ndarray, truth: Truth, reach: float = 0.0) -> np.ndarray:
+    """True where all five key points fall inside the crop, or at most ``reach`` crop sides beyond it.
+
+    ``reach`` > 0 keeps crops that cut a toe off as landmark samples. A bead's toes are the ends of its
+    box, so every crop narrower than the bead (R-Net's squares of wide, flat beads are) loses them; an O-Net
+    that never saw such a crop put both toes 20-30 px inside the bead on all of the misses of a tuning set.
+    """
     if truth.keypoints_px is None:
         return np.zeros(boxes_matlab.shape[0], bool)
     _, lm = targets(boxes_matlab, truth)
-    return np.all((lm > 0.0) & (lm < 1.0), axis=1)
+    return np.all((lm > -reach) & (lm < 1.0 + reach), axis=1)
 
 
 def random_candidates(
@@ -218,9 +223,14 @@ def random_candidates(
 
 
 def select(
-    boxes_matlab: np.ndarray, truth: Truth, quota: dict[str, int], rng: np.random.Generator
+    boxes_matlab: np.ndarray,
+    truth: Truth,
+    quota: dict[str, int],
+    rng: np.random.Generator,
+    landmark_reach: float = 0.0,
 ) -> dict[str, np.ndarray]:
-    """Up to ``quota[kind]`` candidates of each kind (landmark: positives with all five points inside)."""
+    """Up to ``quota[kind]`` candidates of each kind (landmark: positives with all five points inside the
+    crop or within ``landmark_reach`` crop sides of it, :func:`landmarks_inside`)."""
     labels = label_by_iou(boxes_matlab, truth)
     pools = {
         "neg": boxes_matlab[labels == LABEL_NEG],
@@ -228,7 +238,7 @@ def select(
         "part": boxes_matlab[labels == LABEL_PART],
     }
     positives = boxes_matlab[labels == LABEL_POS]
-    pools["landmark"] = positives[landmarks_inside(positives, truth)]
+    pools["landmark"] = positives[landmarks_inside(positives, truth, landmark_reach)]
     chosen: dict[str, np.ndarray] = {}
     for kind, pool in pools.items():
         n = min(int(quota.get(kind, 0)), pool.shape[0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -73,7 +74,7 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
     for name in ("pnet.onnx", "rnet.onnx", "onet.onnx", "cascade.json", "provenance.json"):
         assert (config.out_dir / name).is_file()
     doc = json.loads((config.out_dir / "provenance.json").read_text())
-    assert doc["command"] == "test" and doc["seed"] == 3
+    assert doc["command"] == "test" and doc["seed"] == 3 and doc["landmark_reach"] == 0.0
     for stage in ("pnet", "rnet", "onet"):
         counts = doc["stages"][stage]["patches"]
         assert counts["neg"] > 0 and counts["pos"] > 0 and counts["landmark"] > 0
@@ -135,3 +136,50 @@ def test_the_keypoint_box_margin_is_how_far_the_truth_boxes_reach_beyond_the_key
     items.append((np.zeros((2, 2), np.uint8), Truth(None, None)))  # a gap image counts for nothing
     assert derive_keypoint_box_margin_px(items) == 4.0
     assert derive_keypoint_box_margin_px(items[-1:]) is None
+
+
+def test_landmark_reach_is_part_of_every_stage_key_and_absent_keys_stay_valid(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from station.train.pipeline import StageCache
+
+    base = TrainConfig(out_dir=tmp_path / "m", work_dir=tmp_path / "w")
+    reach = replace(base, landmark_reach=0.3)
+    for stage in ("pnet", "rnet", "onet"):
+        assert StageCache.key(stage, base, 30.0, "") != StageCache.key(stage, reach, 30.0, "")
+    # a run without the setting keeps the key it had before the setting existed
+    doc = {
+        "stage": "onet",
+        "seed": base.seed,
+        "pairs": base.train_pairs,
+        "patches": base.patches["onet"],
+        "epochs": base.epochs["onet"],
+        "lr": base.lr,
+        "batch": base.batch_size,
+        "val": base.val_fraction,
+        "min_size_px": 30.0,
+        "upstream": "",
+    }
+    old_key = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+    assert StageCache.key("onet", base, 30.0, "") == old_key
+
+
+def test_train_refuses_a_landmark_reach_outside_0_1_before_any_work(tmp_path: Path) -> None:
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "station.cli",
+            "train",
+            "mtcnn",
+            "--out",
+            str(tmp_path / "m"),
+            "--landmark-reach",
+            "1.5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode != 0 and "--landmark-reach must lie in [0, 1]" in run.stderr
+    assert not (tmp_path / "m").exists()

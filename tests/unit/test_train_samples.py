@@ -98,3 +98,21 @@ def test_cut_gives_the_cascades_crops_with_labels_and_targets() -> None:
     assert np.all(data.landmarks[~lm_rows] == 0) and np.all(data.bbox[data.labels == LABEL_NEG] == 0)
     assert np.any(data.bbox[data.labels == LABEL_POS] != 0)
     assert data.counts == {"neg": 5, "pos": 3, "part": 3, "landmark": 4}
+
+
+def test_landmark_reach_keeps_crops_that_cut_a_toe_off_and_no_others() -> None:
+    from station.train.samples import landmarks_inside
+
+    # a square over the bead's middle (R-Net's square of a wide bead): the toes at x 28 and 72 are outside
+    narrow = np.array([[35.0, 2.0, 74.0, 41.0]])  # MATLAB box, side 40: D at 28 is 0.15 sides left of it
+    far = np.array([[45.0, 2.0, 84.0, 41.0]])  # D 0.4 sides left of it
+    assert not landmarks_inside(narrow, TRUTH)[0]
+    assert landmarks_inside(narrow, TRUTH, reach=0.3)[0]
+    assert not landmarks_inside(far, TRUTH, reach=0.3)[0]
+    _, lm = targets(narrow, TRUTH)
+    assert lm[0, 3] < 0.0  # D's target lies left of the crop: a regression target outside [0, 1]
+    rng = np.random.default_rng(1)
+    boxes = np.concatenate([narrow, far])
+    assert select(boxes, TRUTH, {"landmark": 2}, rng)["landmark"].shape[0] == 0
+    chosen = select(boxes, TRUTH, {"landmark": 2}, rng, landmark_reach=0.3)["landmark"]
+    np.testing.assert_array_equal(chosen, narrow)
