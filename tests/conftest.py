@@ -32,7 +32,7 @@ def converging_rig(
     angle = np.radians(convergence_deg)
     # right camera centre at +x baseline in the left frame, rotated about y towards the left optical axis
     r_cam_r2cam = make_transform(np.array([0.0, -angle, 0.0]), [baseline_mm, 0.0, 0.0])
-    cam2cam_r = np.linalg.inv(r_cam_r2cam)
+    cam2cam_r = np.asarray(np.linalg.inv(r_cam_r2cam), dtype=np.float64)
     return StereoRig(left, right, cam2cam_r[:3, :3], cam2cam_r[:3, 3])
 
 

@@ -140,7 +140,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
     detect_near_cpu: list[float] = []
     for pair in pairs:
         found = cascade.detect(pair.left)
-        region = BeadMeasurer(pair.stereo, cascade)._transfer_box(found[0].box_px, "left") if found else None
+        region = BeadMeasurer(pair.stereo, cascade).transfer_box(found[0].box_px, "left") if found else None
         if region is not None:
             c0 = time.process_time()
             cascade.detect_in(pair.right, region)

@@ -361,7 +361,7 @@ class BeadMeasurer:
             # box can appear there (its epipolar band over the working depth range).
             found, side_missing = (det_l, "right") if det_r is None else (det_r, "left")
             assert found is not None
-            box = self._transfer_box(found.box_px, "left" if side_missing == "right" else "right")
+            box = self.transfer_box(found.box_px, "left" if side_missing == "right" else "right")
             if box is not None:
                 stand_in = _Box(box, 0.5 * float(found.score), None)
                 det_l, det_r = (det_l, stand_in) if side_missing == "right" else (stand_in, det_r)
@@ -472,7 +472,7 @@ class BeadMeasurer:
 
     def _detect_right(self, right: NDArray[np.uint8], det_l: DetectionLike | None) -> DetectionLike | None:
         """The right image's best detection: first where the left box can appear (its epipolar band over the
-        working depths, ``_transfer_box``), then, if nothing is found there, in the whole image.
+        working depths, ``transfer_box``), then, if nothing is found there, in the whole image.
 
         The bead seen on the left can only be imaged in that band, so the narrowed search finds it at a
         fraction of the cost; searching the rest of the image only on a miss keeps every right detection
@@ -484,7 +484,7 @@ class BeadMeasurer:
         detect_in = getattr(self.detector, "detect_in", None)
         detect_near = getattr(self.detector, "detect_near", None) if cfg.stereo_near else None
         if cfg.stereo_search and det_l is not None and (detect_in is not None or detect_near is not None):
-            region = self._transfer_box(det_l.box_px, "left")
+            region = self.transfer_box(det_l.box_px, "left")
             if region is not None:
                 x1, y1, x2, y2 = det_l.box_px
                 side_px = max(x2 - x1, y2 - y1) + 1.0  # the cascade's squared box
@@ -509,11 +509,12 @@ class BeadMeasurer:
             flags.append("saturation")
         return flags
 
-    def _transfer_box(
+    def transfer_box(
         self, box_px: tuple[float, float, float, float], from_side: str
     ) -> tuple[float, float, float, float] | None:
         """Where a box of one image can appear in the other: its corners' rays over the working depths
-        (0.85 to 1.2 times the depth where the optical axes pass closest), projected; clipped to the image."""
+        (0.85 to 1.2 times the depth where the optical axes pass closest), projected; clipped to the image.
+        The pipeline's stereo search region; public for the cascade bench, which times that search."""
         rig = self.rig
         src, dst = rig.camera(from_side), rig.camera("right" if from_side == "left" else "left")
         x1, y1, x2, y2 = (float(v) for v in box_px)

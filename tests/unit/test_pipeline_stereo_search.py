@@ -229,7 +229,7 @@ def test_cascade_detect_near_finds_the_bead_detect_in_finds() -> None:
             break
     else:
         pytest.fail("the shipped models found no bead in 10 white-glue renders")
-    region = BeadMeasurer(pair.stereo, cascade)._transfer_box(left[0].box_px, "left")
+    region = BeadMeasurer(pair.stereo, cascade).transfer_box(left[0].box_px, "left")
     assert region is not None
     x1, y1, x2, y2 = left[0].box_px
     side = max(x2 - x1, y2 - y1) + 1.0
