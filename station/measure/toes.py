@@ -51,6 +51,9 @@ class ToeSettings:
     gap_min_blurs: float = 1.2  # ... and than this many blurs is a gap, if it ends on the substrate
     long_gap_mm: float = 0.25  # longer than this and than ...
     long_gap_blurs: float = 2.5  # ... this many blurs, it may end up to 3 band floors above it (blur)
+    # ... and begin as low as this fraction of the band floor: a shallow flank of black glue fades to a thin
+    # dim film before its stripe vanishes, so the last point before the hole may be the flank's foot
+    long_gap_start_fraction: float = 0.3
     gap_end_steps: float = 0.5  # the toe lies this many point spacings inward of the substrate end of a gap
     # with per-camera points (analyse_section's from_left): each camera's first substrate point after a gap
     # counts if it lies within this many spacings of the first of all, and its run's sub-pixel end
@@ -570,14 +573,16 @@ def analyse_section(
         # that end of the gap is the toe (``substrate_end_toe``). The older rules are kept for comparison:
         # the seed (refined cascade points) clamped to the gap, or the flank's extrapolation.
         foot_i = found if found is not None else len(s_side) - 1
-        jumps = np.nonzero(np.abs(np.diff(s_side[: foot_i + 1])) > gap_mm)[0]  # gaps up to the foot only
+        # gaps up to the foot, and the one right after it (a long gap may start at the foot: see below)
+        jumps = np.nonzero(np.abs(np.diff(s_side[: foot_i + 2])) > gap_mm)[0]
         # the gap nearest the substrate (the last going outward) that spans a drop from flank to substrate
         for g in jumps[::-1]:
             h_in, h_out = float(h_side[g]), float(h_side[g + 1])
             # a long hole may end a little above the substrate (blur); a short one is a gap only if it lands
             # on the substrate, else it is a sampling hole in a shallow flank
             long_gap = abs(float(s_side[g + 1] - s_side[g])) > long_gap_mm
-            if h_in >= lo and h_out < (3.0 * lo if long_gap else lo):
+            start_ok = h_in >= (cfg.long_gap_start_fraction * lo if long_gap else lo)
+            if start_ok and h_out < (3.0 * lo if long_gap else lo):
                 flags.append(f"{side_name}_stripe_gap")
                 s_in, s_out = float(s_side[g]), float(s_side[g + 1])
                 lo_s, hi_s = min(s_in, s_out), max(s_in, s_out)

@@ -112,3 +112,26 @@ def test_labels_of_the_wrong_length_are_ignored() -> None:
     odd = analyse_section(pts, settings=SHARP, from_left=from_left[:-1], run_end_mm=np.zeros((3, 3)))
     assert plain is not None and odd is not None
     np.testing.assert_allclose(odd.keypoints_mm, plain.keypoints_mm)
+
+
+def test_a_long_hole_after_a_shallow_flank_fading_into_its_foot_is_a_gap() -> None:
+    """Black glue's shallow flank fades to a dim film just above the substrate (one point, under the fit
+    band's floor) before its stripe vanishes; the substrate's stripe resumes 0.38 mm further out, at the
+    toe (x = 3). The hole is a gap: the toe is where the stripe resumes, not at the dim point."""
+    pitch = 0.03
+    x = np.arange(-8.0, 8.0, pitch)
+    z = np.where(np.abs(x) < 3.0, 1.5 * (1 - (x / 3.0) ** 2), 0.0)
+    keep = ~((x > 2.5) & (x < 3.0))  # the dark film: no stripe from x = 2.5 to the toe ...
+    film = np.array([2.62]), np.array([0.022])  # ... but one dim point on it, under the noise floor
+    xs, zs = np.concatenate([x[keep], film[0]]), np.concatenate([z[keep], film[1]])
+    order = np.argsort(xs)
+    pts = to_cam(xs[order], zs[order])
+    sec = analyse_section(pts, settings=SHARP)
+    assert sec is not None and "right_stripe_gap" in sec.flags
+    e_x = float((sec.keypoints_mm[E] - to_cam(np.array([0.0]), np.array([0.0]))[0]) @ (ROT @ [1.0, 0, 0]))
+    assert abs(e_x) == pytest.approx(3.0, abs=0.03)
+    # the earlier rule (a long gap starts at the band floor or above) ended the bead at the dim point
+    old = analyse_section(pts, settings=ToeSettings(blur_mm=0.01, long_gap_start_fraction=1.0))
+    assert old is not None
+    e_old = float((old.keypoints_mm[E] - to_cam(np.array([0.0]), np.array([0.0]))[0]) @ (ROT @ [1.0, 0, 0]))
+    assert abs(e_old) < 2.9
