@@ -54,6 +54,9 @@ class ToeSettings:
     # ... and begin as low as this fraction of the band floor: a shallow flank of black glue fades to a thin
     # dim film before its stripe vanishes, so the last point before the hole may be the flank's foot
     long_gap_start_fraction: float = 0.3
+    # ... and it ends at most this high (3 band floors are 0.7 mm on a 6 mm bead: a dropout in the middle of
+    # a tall flank was taken for the gap to the substrate, and its end for the toe, 0.25 mm inside)
+    long_gap_end_mm: float = 0.3
     gap_end_steps: float = 0.5  # the toe lies this many point spacings inward of the substrate end of a gap
     # with per-camera points (analyse_section's from_left): each camera's first substrate point after a gap
     # counts if it lies within this many spacings of the first of all, and its run's sub-pixel end
@@ -582,7 +585,8 @@ def analyse_section(
             # on the substrate, else it is a sampling hole in a shallow flank
             long_gap = abs(float(s_side[g + 1] - s_side[g])) > long_gap_mm
             start_ok = h_in >= (cfg.long_gap_start_fraction * lo if long_gap else lo)
-            if start_ok and h_out < (3.0 * lo if long_gap else lo):
+            end_max = min(3.0 * lo, max(cfg.long_gap_end_mm, lo)) if long_gap else lo
+            if start_ok and h_out < end_max:
                 flags.append(f"{side_name}_stripe_gap")
                 s_in, s_out = float(s_side[g]), float(s_side[g + 1])
                 lo_s, hi_s = min(s_in, s_out), max(s_in, s_out)

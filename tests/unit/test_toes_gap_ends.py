@@ -135,3 +135,23 @@ def test_a_long_hole_after_a_shallow_flank_fading_into_its_foot_is_a_gap() -> No
     assert old is not None
     e_old = float((old.keypoints_mm[E] - to_cam(np.array([0.0]), np.array([0.0]))[0]) @ (ROT @ [1.0, 0, 0]))
     assert abs(e_old) < 2.9
+
+
+def test_a_hole_in_the_middle_of_a_tall_flank_is_not_the_gap_to_the_substrate() -> None:
+    """A 6 mm cap (toes at x = +-6) whose right flank loses its stripe for 0.26 mm from 0.97 to 0.43 mm above
+    the substrate (a speckle dropout), then runs on down to the toe: the toe is the flank's, at x = 6."""
+    x = np.arange(-10.0, 10.0, 0.02)
+    z = np.where(np.abs(x) < 6.0, 6.0 * (1 - (x / 6.0) ** 2), 0.0)
+    hole = (x > 0) & (z < 0.97) & (z > 0.43)
+    pts = to_cam(x[~hole], z[~hole])
+    sec = analyse_section(pts, settings=SHARP)
+    assert sec is not None and "right_stripe_gap" not in sec.flags
+    e_x = float((sec.keypoints_mm[E] - to_cam(np.array([0.0]), np.array([0.0]))[0]) @ (ROT @ [1.0, 0, 0]))
+    assert abs(e_x) == pytest.approx(6.0, abs=0.03)
+    # with the end allowed as high as 3 band floors (0.72 mm here) the hole's end became the toe
+    loose = analyse_section(pts, settings=ToeSettings(blur_mm=0.01, long_gap_end_mm=10.0))
+    assert loose is not None and "right_stripe_gap" in loose.flags
+    e_loose = float(
+        (loose.keypoints_mm[E] - to_cam(np.array([0.0]), np.array([0.0]))[0]) @ (ROT @ [1.0, 0, 0])
+    )
+    assert abs(e_loose) < 5.9
