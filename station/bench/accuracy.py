@@ -38,6 +38,9 @@ METHODS = ("ours", "refined", "cascade", "full-stripe")
 GLUES = ("white", "blue", "black")
 METRICS = ("width", "height")
 TOLERANCE_MM = 1.0  # +/- 1 mm: the %GRR reference band
+# the repeatability beads are items REPEAT_INDEX0 + j of the bench seed: the same beads whatever --n (they
+# were items n + j, so a shorter run studied other beads), and never one of the n test sections
+REPEAT_INDEX0 = 1_000_000
 
 # The paper's own figures (its abstract: over its three glue colours), beside ours in every table.
 PAPER = {"mae_mm": (0.67, 0.99), "mre_pct": (6.7, 9.7), "mt_ms": (106.0, 117.0)}
@@ -218,6 +221,8 @@ def run_accuracy(
     cfg = SectionConfig(effects=bench_effects(effects or {}))
 
     cv2.setNumThreads(1)
+    if not 0 <= n < REPEAT_INDEX0:
+        raise ConfigError(f"--n must lie in [0, {REPEAT_INDEX0}), got {n}")
     for m in methods:
         if m not in METHODS:
             raise ConfigError(f"unknown method {m!r}; expected some of {', '.join(METHODS)}")
@@ -294,7 +299,7 @@ def run_accuracy(
     repeat_beads: list[dict[str, Any]] = []
     for j in range(repeat_sections * len(glues) if repeats >= 2 else 0):
         glue = glues[j % len(glues)]
-        sec_seed = pair_seed(seed, n + j)
+        sec_seed = pair_seed(seed, REPEAT_INDEX0 + j)
         try:
             world, cam2base, rig, _, _ = random_section_scene(
                 sec_seed, glue=glue, bead_present=True, config=cfg

@@ -136,3 +136,14 @@ def test_cli_effects_are_name_value_pairs() -> None:
     assert _effects(["speckle=false", "speckle_contrast=0.2"]) == {"speckle": False, "speckle_contrast": 0.2}
     with pytest.raises(ConfigError, match="NAME=VALUE"):
         _effects(["speckle"])
+
+
+def test_the_repeatability_beads_do_not_depend_on_the_number_of_sections() -> None:
+    one = run_accuracy(1, 7, glues=("white",), methods=("ours",), repeats=2, repeat_sections=1)
+    three = run_accuracy(3, 7, glues=("white",), methods=("ours",), repeats=2, repeat_sections=1)
+    assert [b["render_seed"] for b in one["repeat_beads"]] == [
+        b["render_seed"] for b in three["repeat_beads"]
+    ]
+    assert one["repeat_beads"][0]["methods"] == three["repeat_beads"][0]["methods"]
+    with pytest.raises(ConfigError, match="--n"):
+        run_accuracy(-1, 7)
