@@ -116,6 +116,10 @@ class PipelineSettings:
     mono_agree_px: float = 0.7  # a single-camera (ray x laser plane) point must land this near a centre
     one_sided: bool = True  # "ours": a bead found in one image only is searched for in the other's band
     min_confidence: float = 0.1  # below this a section is reported as not measured ("low_confidence")
+    # a profile lower than this fraction of the detected bead's height (the refined cascade points') is not
+    # that bead: the stripe in the boxes missed it (one trial in 560 on the bench read 0.6 mm for a 5.2 mm
+    # bead; the next-lowest ratio was 0.93). Reported as not measured ("profile_below_detection").
+    min_height_ratio: float = 0.5
     stereo_search: bool = True  # right image: search only the left box's epipolar band (whole image if none)
     # ... and first with R-Net / O-Net alone on squares of the left box's size at the stripe there (the
     # detector's ``detect_near``; the band search on a miss). With the 13 December models: MT 22.7 ->
@@ -460,12 +464,19 @@ class BeadMeasurer:
                 clock.total()
                 return result
             flags.append("fallback_refined")
-            return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, 0.5 * score, clock, 1.0)
+            # the fallback is the cascade pair's refined points; where the two images' points disagree it
+            # has nothing to stand on (2 of 2 such sections in 900 + 270 on the bench were 0.4-2.5 mm off):
+            # reported as not measured, its values kept under detections["rejected"]
+            trust = 0.0 if "lr_disagreement" in flags else 1.0
+            return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, 0.5 * score, clock, trust)
         flags += section.flags
         flags += self._coverage_flags(cloud)
         kp_mm = section.keypoints_mm
         pix_l, pix_r = project_px(self.rig, kp_mm)
         quality = self._quality(section, cloud, contrast)
+        if kp_paper_mm is not None and self._below_detection(kp_mm, kp_paper_mm):
+            flags.append("profile_below_detection")
+            quality = 0.0  # reported as not measured, its values kept under detections["rejected"]
         return self._finish(result, kp_mm, pix_l, pix_r, section, flags, score, clock, quality)
 
     # ---------------------------------------------------------------------------------------- pieces
@@ -565,6 +576,15 @@ class BeadMeasurer:
         except np.linalg.LinAlgError:
             return 200.0
         return float(t) if 20.0 < t < 5000.0 else 200.0
+
+    def _below_detection(self, kp_mm: FloatArray, kp_detected_mm: FloatArray) -> bool:
+        """Is the profile's bead far lower than the detected one (``min_height_ratio``)?"""
+        try:
+            detected = bead_height_mm(kp_detected_mm)
+            measured = bead_height_mm(kp_mm)
+        except ValueError:
+            return False
+        return bool(detected > 0.0 and measured < self.settings.min_height_ratio * detected)
 
     def _blur_mm(self, cloud: StripeCloud, curve_l: StripeCurve, curve_r: StripeCurve) -> float:
         """The image blur (stripe sigma and the ridge detector's smoothing) as a length in the section."""

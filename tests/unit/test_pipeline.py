@@ -210,6 +210,19 @@ def test_a_section_below_the_confidence_floor_is_not_measured(pairs) -> None:  #
     assert res.detections["rejected"]["width_mm"] == pytest.approx(ok.width_mm)
 
 
+def test_a_profile_far_lower_than_the_detected_bead_is_not_measured(pairs) -> None:  # type: ignore[no-untyped-def]
+    # the real case: a stripe profile of 0.6 mm where the detection framed a 5.2 mm bead (the stripe in the
+    # boxes missed it); here any profile is made "too low" by asking for 1.5x the detected height
+    pair = pairs[1]
+    ok = measure_pair(pair.left, pair.right, pair.stereo, primed(pair))
+    assert ok.detected and "profile_below_detection" not in ok.flags
+    strict = PipelineSettings(min_height_ratio=1.5)
+    res = measure_pair(pair.left, pair.right, pair.stereo, primed(pair), strict)
+    assert not res.detected
+    assert {"profile_below_detection", "low_confidence"} <= set(res.flags)
+    assert res.width_mm is None and res.detections["rejected"]["height_mm"] == pytest.approx(ok.height_mm)
+
+
 @pytest.mark.parametrize(
     "values", [[0.3, 0.1, 0.2, 4.0, 0.25], [1.0, 2.0], [0.5, np.nan, 0.1], [np.inf, 1.0, 2.0]]
 )
@@ -276,3 +289,26 @@ def test_equal_calibrations_share_one_rig_object(pairs) -> None:  # type: ignore
     special = Special(rig.left, rig.right, rig.R, rig.T)
     assert _shared_rig(special) is special
     assert BeadMeasurer(copy.deepcopy(pairs[0].stereo), primed(pairs[0])).rig is first
+
+
+def test_a_fallback_on_disagreeing_detections_is_not_measured() -> None:
+    """A rendered failure (the bench's blue repeat bead, render seed 3453286611, trial 3): the stripe misses
+    the bead zone, the shipped cascade's left and right points disagree, and the fallback to them read a
+    5.68 mm bead for 8.23 mm. Now not measured; the other two trials are measured within 0.1 mm."""
+    from simulators.optics import SectionConfig, random_section_scene, render_pair_at
+    from station.measure.mtcnn import Cascade
+
+    cfg = SectionConfig()
+    world, cam2base, rig, _, _ = random_section_scene(3453286611, glue="blue", bead_present=True, config=cfg)
+    cascade = Cascade(intra_op_threads=1)
+    results = []
+    for k in range(3):
+        pair = render_pair_at(
+            world, cam2base, rig, np.random.default_rng([3453286611, k + 1]), effects=cfg.effects
+        )
+        results.append((pair.truth, BeadMeasurer(pair.stereo, cascade).measure(pair.left, pair.right)))
+    bad_truth, bad = results[2]
+    assert not bad.detected and {"fallback_refined", "lr_disagreement", "low_confidence"} <= set(bad.flags)
+    assert abs(bad.detections["rejected"]["width_mm"] - bad_truth["width_mm"]) > 1.0
+    for truth, res in results[:2]:
+        assert res.detected and abs(res.width_mm - truth["width_mm"]) < 0.1
