@@ -112,15 +112,19 @@ def test_cascade_detect_in_keeps_to_windows_that_touch_the_region(tmp_path: Path
     assert cascade.detect_in(image, (2000.0, 10.0, 2100.0, 20.0)) == []  # outside the image
 
 
-def test_cascade_detect_in_the_box_region_finds_the_whole_image_detection() -> None:
-    cascade = Cascade()
+def _first_detected(cascade: Cascade, side: str) -> tuple[Any, list[Any]]:
+    """The first of 10 white-glue renders in whose ``side`` image the shipped cascade finds a bead."""
     for seed in range(881230, 881240):
         pair = render_random_section(seed, glue="white", bead_present=True)
-        whole = cascade.detect(pair.right)
-        if whole:
-            break
-    else:
-        pytest.fail("the shipped models found no bead in 10 white-glue renders")
+        found = cascade.detect(pair.right if side == "right" else pair.left)
+        if found:
+            return pair, found
+    pytest.fail("the shipped models found no bead in 10 white-glue renders")
+
+
+def test_cascade_detect_in_the_box_region_finds_the_whole_image_detection() -> None:
+    cascade = Cascade()
+    pair, whole = _first_detected(cascade, "right")
     x1, y1, x2, y2 = whole[0].box_px
     inside = cascade.detect_in(pair.right, (x1 - 20, y1 - 200, x2 + 20, y2 + 200))
     assert inside and np.allclose(inside[0].box_px, whole[0].box_px, atol=1e-3)
@@ -222,13 +226,7 @@ def test_local_part_crops_equal_the_whole_image_crops() -> None:
 
 def test_cascade_detect_near_finds_the_bead_detect_in_finds() -> None:
     cascade = Cascade()
-    for seed in range(881230, 881240):
-        pair = render_random_section(seed, glue="white", bead_present=True)
-        left = cascade.detect(pair.left)
-        if left:
-            break
-    else:
-        pytest.fail("the shipped models found no bead in 10 white-glue renders")
+    pair, left = _first_detected(cascade, "left")
     region = BeadMeasurer(pair.stereo, cascade).transfer_box(left[0].box_px, "left")
     assert region is not None
     x1, y1, x2, y2 = left[0].box_px
