@@ -28,7 +28,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from station.errors import InputError
-from station.measure.mtcnn import Cascade, fix_boxes
+from station.measure.mtcnn import Cascade
+from station.measure.mtcnn_boxes import fix_boxes
 from station.train.evaluate import evaluate_cascade
 from station.train.export import export_onnx
 from station.train.fit import FitConfig, fit, split

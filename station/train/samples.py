@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from station.measure.mtcnn import crop_patches, square_boxes
+from station.measure.mtcnn_boxes import crop_patches, square_boxes
 
 LABEL_NEG = 0
 LABEL_POS = 1

@@ -15,21 +15,19 @@ import numpy as np
 import pytest
 
 from simulators.optics import render_random_section
-from station.measure import mtcnn
+from station.measure import mtcnn_boxes
 from station.measure.band import StripeBand, find_stripe_band
-from station.measure.mtcnn import (
-    Cascade,
+from station.measure.mtcnn import Cascade, default_model_dir, read_settings
+from station.measure.mtcnn_boxes import (
     area_level,
     band_cells,
     band_tiles,
     cells_to_level_span,
     crop_patches,
-    default_model_dir,
     nms,
     nms_reference,
     pnet_map_size,
     pyramid_scales,
-    read_settings,
 )
 
 RNG = np.random.default_rng(42)
@@ -115,7 +113,7 @@ def test_pnet_on_a_band_reproduces_the_whole_levels_cells_exactly() -> None:
     for scale in pyramid_scales(height, width, 14.0, 0.709):
         hs, ws = math.ceil(height * scale), math.ceil(width * scale)
         full_level = area_level(integral, (hs, ws), (0, hs), (0, ws))
-        prob_full = cascade.pnet.run(mtcnn.normalise(full_level[None, :, :, None]))[0][0, 1]
+        prob_full = cascade.pnet.run(mtcnn_boxes.normalise(full_level[None, :, :, None]))[0][0, 1]
         assert prob_full.shape == (pnet_map_size(hs), pnet_map_size(ws))
         margin = 0.5 * 12 / scale
         r_cells = band_cells(band.row0, band.row1, height, hs, margin)
@@ -123,7 +121,7 @@ def test_pnet_on_a_band_reproduces_the_whole_levels_cells_exactly() -> None:
         assert r_cells is not None and c_cells is not None
         rows, cols = cells_to_level_span(*r_cells, hs), cells_to_level_span(*c_cells, ws)
         level = area_level(integral, (hs, ws), rows, cols)
-        prob = cascade.pnet.run(mtcnn.normalise(level[None, :, :, None]))[0][0, 1]
+        prob = cascade.pnet.run(mtcnn_boxes.normalise(level[None, :, :, None]))[0][0, 1]
         want = prob_full[r_cells[0] : r_cells[1] + 1, c_cells[0] : c_cells[1] + 1]
         assert prob.shape == want.shape
         np.testing.assert_allclose(prob, want, atol=1e-5)
@@ -270,7 +268,7 @@ def test_tiles_reproduce_the_whole_levels_boxes_in_its_cell_order() -> None:
         tiles = band_tiles(band, (height, width), (hs, ws), 0.5 * 12 / scale)
         split += len(tiles) > 1
         full = area_level(integral, (hs, ws), (0, hs), (0, ws))
-        prob, reg = cascade.pnet.run(mtcnn.normalise(full[None, :, :, None]))[:2]
+        prob, reg = cascade.pnet.run(mtcnn_boxes.normalise(full[None, :, :, None]))[:2]
         masked = np.zeros_like(prob[0, 1])
         parts = []
         for (r0, r1), (c0, c1) in tiles:
@@ -281,7 +279,7 @@ def test_tiles_reproduce_the_whole_levels_boxes_in_its_cell_order() -> None:
             parts.append(cascade._pnet_boxes(level, scale, r0, c0))
         got = np.concatenate(parts)
         got = got[np.lexsort((got[:, 0], got[:, 1]))]
-        want = mtcnn.generate_boxes(masked, reg[0], scale, 0.05)
+        want = mtcnn_boxes.generate_boxes(masked, reg[0], scale, 0.05)
         assert got.shape == want.shape and got.shape[0] > 0
         np.testing.assert_allclose(got, want, atol=1e-5)
     assert split >= 1  # the curve was cut into several tiles on the finest level

@@ -12,8 +12,8 @@ import torch
 
 from station.errors import ErrorCode, InputError, StationError
 from station.measure import mtcnn
-from station.measure.mtcnn import (
-    Cascade,
+from station.measure.mtcnn import Cascade
+from station.measure.mtcnn_boxes import (
     crop_patches,
     fix_boxes,
     generate_boxes,

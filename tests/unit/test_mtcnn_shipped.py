@@ -10,7 +10,8 @@ import onnxruntime as ort
 import pytest
 
 from simulators.optics import render_random_section
-from station.measure.mtcnn import Cascade, _Net, default_model_dir, tune_graph
+from station.measure.mtcnn import Cascade, _Net, default_model_dir
+from station.measure.onnx_tuning import tune_graph
 
 
 def test_shipped_models_follow_the_contract() -> None:

@@ -205,7 +205,8 @@ def test_detect_near_runs_rnet_and_onet_on_five_squares_at_the_stripe_without_pn
 
 
 def test_local_part_crops_equal_the_whole_image_crops() -> None:
-    from station.measure.mtcnn import _local_part, crop_patches
+    from station.measure.mtcnn import _local_part
+    from station.measure.mtcnn_boxes import crop_patches
 
     rng = np.random.default_rng(5)
     image = rng.integers(0, 256, (120, 150), dtype=np.uint8)

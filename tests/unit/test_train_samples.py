@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from station.measure.mtcnn import crop_patches, regress
+from station.measure.mtcnn_boxes import crop_patches, regress
 from station.train.samples import (
     DEFAULT_RATIO,
     LABEL_LANDMARK,
