@@ -31,17 +31,8 @@ from station.errors import InputError
 from station.geometry import FloatArray, PinholeCamera, StereoRig
 from station.measure.bead import D, E, bead_centre_mm, bead_height_mm, bead_width_mm, cross_section_area_mm2
 from station.measure.refine import RefineResult, RefineSettings, refine_keypoints
-from station.measure.stripe import (
-    StripeCloud,
-    StripeCurve,
-    extract_centres,
-    ideal_rig,
-    median_f64,
-    project_px,
-    stripe_axis,
-    triangulate_stripes,
-    undistort_px,
-)
+from station.measure.stereo_match import StripeCloud, ideal_rig, project_px, triangulate_stripes, undistort_px
+from station.measure.stripe import StripeCurve, extract_centres, median_f64, stripe_axis
 from station.measure.toes import Section, ToeSettings, safe_analyse_section
 
 METHODS = ("ours", "refined", "cascade")
@@ -54,7 +45,7 @@ STEREO_WINDOW_RATIO = 2.0
 _CONVERGENCE_MM: dict[tuple[bytes, bytes], float] = {}
 
 # One rig object per distinct rig value: the stages key their per-rig work on the object (the distortion-free
-# twin, stripe.ideal_rig, ~0.1 ms to build), and a bench brings a new, equal calibration with every pair.
+# twin, stereo_match.ideal_rig, ~0.1 ms to build), and a bench brings a new, equal calibration every pair.
 _RIGS: dict[tuple[Any, ...], StereoRig] = {}
 
 

@@ -35,7 +35,8 @@ from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from station.geometry import FloatArray, PinholeCamera, StereoRig
-from station.measure.stripe import BlockCentroids, ideal_rig, undistort_px
+from station.measure.stereo_match import ideal_rig, undistort_px
+from station.measure.stripe import BlockCentroids
 
 FORMULATIONS = ("weighted", "minimax", "lexicographic")
 
@@ -178,7 +179,7 @@ class LocalUndistortion:
 
     The refinement moves each point by at most H_l pixels from its cascade position, where the lens
     distortion is affine to far better than 0.001 px; linearising once (one undistortion of the points and
-    two probes each, :func:`~station.measure.stripe.undistort_px`) instead of undistorting at every step
+    two probes each, :func:`~station.measure.stereo_match.undistort_px`) instead of undistorting at every step
     keeps the loop's arithmetic to a few flops per point.
     """
 

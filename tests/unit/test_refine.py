@@ -262,7 +262,7 @@ def test_the_loop_equals_its_plain_array_form(synthetic, half_height_px: int) ->
 
 def test_local_undistortion_keeps_the_array_form() -> None:
     """The plain-float Jacobians are the array arithmetic's: finite differences and closed-form inverses."""
-    from station.measure.stripe import undistort_px
+    from station.measure.stereo_match import undistort_px
 
     cam = render_synthetic(3, half_length_mm=4.0).stereo.rig.right
     base = np.array([[12.0, 30.0], [640.0, 512.0], [1200.0, 1000.0]])

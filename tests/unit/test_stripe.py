@@ -7,14 +7,13 @@ import pytest
 
 from station.bench.synthetic import render_synthetic, synthetic_rig
 from station.geometry import invert, transform_points
+from station.measure.stereo_match import epipolar_crossings, triangulate_stripes
 from station.measure.stripe import (
     block_centroid_px,
     block_centroids_px,
-    epipolar_crossings,
     extract_centres,
     run_ends,
     subpixel_run_ends,
-    triangulate_stripes,
 )
 
 
@@ -192,7 +191,7 @@ def test_a_camera_s_own_stripe_is_continued_where_the_other_camera_lost_it(pair)
 
 
 def test_single_camera_points_that_the_other_image_contradicts_are_refused() -> None:
-    from station.measure.stripe import _consistent_with_other
+    from station.measure.stereo_match import _consistent_with_other
 
     # the other image's stripe: a horizontal run of centres from x = 100 to 140 at y = 50
     xs = np.arange(100.0, 141.0)
@@ -320,7 +319,7 @@ def test_block_centroids_remember_cells_without_changing_results() -> None:
 
 
 def test_near_line_pairs_equal_the_dense_distance_matrix() -> None:
-    from station.measure.stripe import near_line_pairs
+    from station.measure.stereo_match import near_line_pairs
 
     rng = np.random.default_rng(7)
     for n, m, spread in ((300, 250, 0.02), (200, 400, 0.3), (40, 30, 0.05), (150, 150, 3.0)):
@@ -340,7 +339,7 @@ def test_near_line_pairs_equal_the_dense_distance_matrix() -> None:
 
 def test_fast_undistortion_projection_and_ideal_rig_match_the_geometry() -> None:
     from station.geometry import PinholeCamera, StereoRig
-    from station.measure.stripe import ideal_rig, project_px, undistort_px
+    from station.measure.stereo_match import ideal_rig, project_px, undistort_px
 
     rig, _ = synthetic_rig()
     k = rig.left.K
@@ -349,7 +348,7 @@ def test_fast_undistortion_projection_and_ideal_rig_match_the_geometry() -> None
     rng = np.random.default_rng(9)
     w, h = lens.image_size_px
     px = rng.uniform([0.0, 0.0], [w, h], (200, 2))
-    from station.measure.stripe import _fast_undistort_ok
+    from station.measure.stereo_match import _fast_undistort_ok
 
     wide = PinholeCamera(
         np.array([[600.0, 0.0, 640.0], [0.0, 600.0, 512.0], [0.0, 0.0, 1.0]]), np.array([-0.1, 0.1])
@@ -373,7 +372,7 @@ def test_fast_undistortion_projection_and_ideal_rig_match_the_geometry() -> None
     for fast, slow in zip(ideal.project(pts), plain.project(pts), strict=True):
         np.testing.assert_allclose(fast, slow, atol=1e-9)
     origin, normal = pts[0], np.array([0.0, 0.6, 0.8])
-    from station.measure.stripe import ray_plane_points
+    from station.measure.stereo_match import ray_plane_points
 
     for side, uv in (("left", ul), ("right", ur)):
         plain_rays = plain.camera(side).rays(uv)
@@ -386,7 +385,12 @@ def test_fast_undistortion_projection_and_ideal_rig_match_the_geometry() -> None
 
 
 def test_crossings_both_ways_equal_the_two_one_way_calls(pair) -> None:  # type: ignore[no-untyped-def]
-    from station.measure.stripe import crossings_both_ways, crossings_undistorted, ideal_rig, undistort_px
+    from station.measure.stereo_match import (
+        crossings_both_ways,
+        crossings_undistorted,
+        ideal_rig,
+        undistort_px,
+    )
 
     rig = pair.stereo.rig
     left, right = extract_centres(pair.left), extract_centres(pair.right)
@@ -565,7 +569,8 @@ def test_medians_of_tied_values_equal_numpy() -> None:
 def test_a_run_end_whose_only_stand_in_is_too_far_moves_no_centre() -> None:
     """The last centre refused and the nearest placed one 2.5 px back (more than a stand-in may move):
     nothing moves, and an empty result is no error (a 300-section bench run once raised here)."""
-    from station.measure.stripe import StripeCurve, _ends_to_move
+    from station.measure.stereo_match import _ends_to_move
+    from station.measure.stripe import StripeCurve
 
     n = 11
     points = np.column_stack([np.arange(n, dtype=np.float64), np.zeros(n)])
@@ -594,7 +599,7 @@ def test_a_run_end_whose_only_stand_in_is_too_far_moves_no_centre() -> None:
 def test_continuations_from_the_step_1b_plane_points_equal_their_own_ray_plane_points(  # type: ignore[no-untyped-def]
     pair, monkeypatch
 ) -> None:
-    import station.measure.stripe as stripe_mod
+    import station.measure.stereo_match as stripe_mod
 
     rig, _ = synthetic_rig()
     curve_l, curve_r = occluded_toe_pair(pair, 10.0)

@@ -19,7 +19,8 @@ from numpy.typing import NDArray
 
 from station.measure.bead import bead_centre_mm, bead_height_mm, bead_width_mm, cross_section_area_mm2
 from station.measure.pipeline import SectionResult, StereoCalibration, as_mono_u8, check_size
-from station.measure.stripe import SATURATION_LEVEL, StripeCurve, empty_curve, triangulate_stripes
+from station.measure.stereo_match import triangulate_stripes
+from station.measure.stripe import SATURATION_LEVEL, StripeCurve, empty_curve
 from station.measure.toes import ToeSettings, safe_analyse_section
 
 
