@@ -240,6 +240,8 @@ def section_truth(world: World, cam2base: FloatArray, rig: Rig, stripe: Stripe) 
     lo = np.array([th[i_in - 1], th[i_out]])
     hi = np.array([th[i_in], th[i_out + 1]])
     t_lo, t_hi, p_lo, p_hi = _refine_transitions(world, cam2base, rig, pi, lo, hi)
+    if not (np.all(np.isfinite(p_lo)) and np.all(np.isfinite(p_hi))):
+        return None  # the laser beside the bead meets no surface (the part ends there): no complete section
     # Entry: lo side is substrate. Exit: lo side is bead.
     sub_in, bead_in = p_lo[0], p_hi[0]
     bead_out, sub_out = p_lo[1], p_hi[1]

@@ -63,3 +63,42 @@ def export_onnx(net: nn.Module, stage: str, path: Path) -> Path:
 def export_cascade(nets: dict[str, nn.Module], out_dir: Path) -> list[Path]:
     """Export ``{'pnet': ..., 'rnet': ..., 'onet': ...}`` into ``out_dir`` as the cascade's model folder."""
     return [export_onnx(nets[s], s, out_dir / f"{s}.onnx") for s in ("pnet", "rnet", "onet")]
+
+
+# A pre-pool PReLU slope in (-SNAP_SLOPE, 0) is stored as 0 (snap_pre_pool_prelu).
+SNAP_SLOPE = 1e-3
+
+
+def snap_pre_pool_prelu(model: bytes, tolerance: float = SNAP_SLOPE) -> tuple[bytes, int]:
+    """The model with every negative PReLU slope above ``-tolerance`` that feeds a MaxPool set to 0, and the
+    number of slopes changed.
+
+    Why: the cascade's runtime pools before a PReLU whose slopes are all >= 0 (exact: a non-decreasing
+    function commutes with max; station.measure.onnx_tuning), on a quarter of the values. SGD leaves the
+    odd slope a hair under zero (one of R-Net's 28 conv1 slopes at -6.8e-5 in the 13 December training),
+    and that one slope cost the rewrite and 1.2 ms per image. Such a slope changes a negative input x by
+    under 1e-3 |x|, so it is stored as what it is: zero.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load_from_string(model)
+    users: dict[str, list[onnx.NodeProto]] = {}
+    for node in graph.graph.node:
+        for name in node.input:
+            users.setdefault(name, []).append(node)
+    inits = {t.name: t for t in graph.graph.initializer}
+    changed = 0
+    for node in graph.graph.node:
+        if node.op_type != "PRelu" or node.input[1] not in inits:
+            continue
+        if not any(u.op_type == "MaxPool" for u in users.get(node.output[0], [])):
+            continue
+        tensor = inits[node.input[1]]
+        slopes = numpy_helper.to_array(tensor).copy()
+        snap = (slopes < 0) & (slopes > -tolerance)
+        if snap.any() and not (slopes[~snap] < 0).any():  # only where it makes every slope >= 0
+            slopes[snap] = 0
+            tensor.CopyFrom(numpy_helper.from_array(slopes, tensor.name))
+            changed += int(snap.sum())
+    return (graph.SerializeToString() if changed else model), changed

@@ -31,7 +31,7 @@ from station.errors import InputError
 from station.measure.mtcnn import Cascade
 from station.measure.mtcnn_boxes import fix_boxes
 from station.train.evaluate import evaluate_cascade
-from station.train.export import export_onnx
+from station.train.export import export_onnx, snap_pre_pool_prelu
 from station.train.fit import FitConfig, fit, split
 from station.train.nets import build, parameter_count
 from station.train.samples import (
@@ -210,13 +210,15 @@ def derive_keypoint_box_margin_px(items: list[tuple[np.ndarray, Truth]]) -> floa
 
     The bead box is the stripe's extent around the key points, so the cascade can put its final box there
     (``keypoint_box_margin_px`` in cascade.json): O-Net's landmarks place a flat bead's box better than its
-    box regression from a square crop does. None when no training bead has both.
+    box regression from a square crop does. None when no training bead has both. A truth with a non-finite
+    value has no reach (one render of 3,000 had a NaN toe, and the median became NaN).
     """
     reach = [
         [kp[:, 0].min() - box[0], kp[:, 1].min() - box[1], box[2] - kp[:, 0].max(), box[3] - kp[:, 1].max()]
         for _, truth in items
         if truth.box_px is not None and truth.keypoints_px is not None
-        for box, kp in [(truth.box_px, truth.keypoints_px)]
+        for box, kp in [(np.asarray(truth.box_px, float), np.asarray(truth.keypoints_px, float))]
+        if np.all(np.isfinite(box)) and np.all(np.isfinite(kp))
     ]
     return round(float(np.median(reach)), 1) if reach else None
 
@@ -366,6 +368,11 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
                 "history": [asdict(h) for h in result.history],
             }
             cache.store(stage, upstream, models_dir, stages[stage])
+        for stage in ("pnet", "rnet", "onet"):  # the models as shipped: slopes a hair under 0 stored as 0
+            path = models_dir / f"{stage}.onnx"
+            snapped, n_snapped = snap_pre_pool_prelu(path.read_bytes())
+            path.write_bytes(snapped)
+            stages[stage]["snapped_prelu_slopes"] = n_snapped
         settings = {
             "min_size_px": min_size,
             "thresholds": list(config.thresholds),

@@ -175,6 +175,14 @@ def test_a_gap_has_no_bead() -> None:
     assert p.truth["width_mm"] == 0.0
 
 
+def test_a_section_whose_laser_beside_the_bead_meets_no_surface_is_no_section() -> None:
+    """Render 7000232 (a training render of 13 December) had a NaN toe D, a NaN box and NaN width: the laser
+    beside the bead ran off the part. That is no complete section, as when the bead runs off the fan."""
+    p = render_random_section(7000232)
+    assert p.truth["bead_present"] is False
+    assert p.truth["keypoints_left_px"] is None and p.truth["width_mm"] == 0.0
+
+
 def test_epipolar_lines_cross_the_stripe_steeply(pairs: list[RenderedPair]) -> None:
     for p in pairs:
         kl = np.asarray(p.truth["keypoints_left_px"])

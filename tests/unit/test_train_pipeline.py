@@ -136,6 +136,43 @@ def test_the_keypoint_box_margin_is_how_far_the_truth_boxes_reach_beyond_the_key
     items.append((np.zeros((2, 2), np.uint8), Truth(None, None)))  # a gap image counts for nothing
     assert derive_keypoint_box_margin_px(items) == 4.0
     assert derive_keypoint_box_margin_px(items[-1:]) is None
+    # a truth with a NaN toe and box (a render bug, fixed since) counts for nothing either, not as NaN
+    broken = Truth(np.full(4, np.nan), np.vstack([kp[:3], [np.nan, np.nan], kp[4:]]))
+    assert derive_keypoint_box_margin_px([*items, (np.zeros((2, 2), np.uint8), broken)]) == 4.0
+
+
+def test_snapping_stores_a_pre_pool_prelu_slope_a_hair_under_zero_as_zero() -> None:
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from station.train.export import snap_pre_pool_prelu
+
+    def model(slopes: list[float], pooled: bool) -> bytes:
+        nodes = [helper.make_node("PRelu", ["x", "a"], ["y"])]
+        if pooled:
+            nodes.append(helper.make_node("MaxPool", ["y"], ["z"], kernel_shape=[2, 2], strides=[2, 2]))
+        out = "z" if pooled else "y"
+        graph = helper.make_graph(
+            nodes,
+            "g",
+            [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2, 4, 4])],
+            [helper.make_tensor_value_info(out, TensorProto.FLOAT, None)],
+            [numpy_helper.from_array(np.array(slopes, np.float32).reshape(2, 1, 1), "a")],
+        )
+        return helper.make_model(graph).SerializeToString()
+
+    def slopes_of(data: bytes) -> np.ndarray:
+        return numpy_helper.to_array(onnx.load_from_string(data).graph.initializer[0]).ravel()
+
+    snapped, n = snap_pre_pool_prelu(model([-6.8e-5, 0.2], pooled=True))
+    assert n == 1 and slopes_of(snapped).tolist() == [0.0, np.float32(0.2)]
+    for kept in (
+        model([-0.1, 0.2], pooled=True),
+        model([-6.8e-5, -0.1], pooled=True),
+        model([-6.8e-5, 0.2], pooled=False),
+    ):
+        # a real negative slope, one that would still leave a negative, or no pool after it: unchanged
+        assert snap_pre_pool_prelu(kept) == (kept, 0)
 
 
 def test_landmark_reach_is_part_of_every_stage_key_and_absent_keys_stay_valid(tmp_path: Path) -> None:

@@ -1,6 +1,6 @@
 format: glue-station-recording
 format_version: 1
-started_at: '2026-12-13T11:19:45.359+00:00'
+started_at: '2026-12-13T15:54:58.303+00:00'
 run_id: 1
 recipe:
   source: recipes/demo-replay.yaml
@@ -28,13 +28,13 @@ config:
       robot:
         backend: ur
         params:
-          host: 127.0.6.238
+          host: 127.0.6.57
           model: ur5e
           frequency_hz: 500.0
       io_board:
         backend: serial
         params:
-          url: socket://127.0.0.1:44343
+          url: socket://127.0.0.1:39633
           timeout_s: 0.3
           max_attempts: 3
           heartbeat_ms: 100
@@ -42,7 +42,7 @@ config:
       camera:
         backend: net
         params:
-          url: tcp://127.0.0.1:37991
+          url: tcp://127.0.0.1:37543
           timeout_s: 5.0
     robot:
       model: ur5e
@@ -101,14 +101,14 @@ config:
       backend: ur
       class: drivers.ur:URRobot
       params:
-        host: 127.0.6.238
+        host: 127.0.6.57
         model: ur5e
         frequency_hz: 500.0
     io_board:
       backend: serial
       class: drivers.io_board:SerialIOBoard
       params:
-        url: socket://127.0.0.1:44343
+        url: socket://127.0.0.1:39633
         timeout_s: 0.3
         max_attempts: 3
         heartbeat_ms: 100
@@ -117,7 +117,7 @@ config:
       backend: net
       class: drivers.camera.net:NetStereoCamera
       params:
-        url: tcp://127.0.0.1:37991
+        url: tcp://127.0.0.1:37543
         timeout_s: 5.0
 calibration:
   stereo: calibration/stereo.yaml
@@ -133,6 +133,6 @@ versions:
   models:
     dir: /work/main/station/measure/models
     sha256:
-      onet.onnx: 6d72e64bd5aeb554
-      pnet.onnx: f9e9e953b3607dc9
-      rnet.onnx: fc413971873ef366
+      onet.onnx: f31e7cd1a107835a
+      pnet.onnx: 85b2c07e68f8dbea
+      rnet.onnx: 36552ff77a00cc58
