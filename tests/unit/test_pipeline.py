@@ -293,22 +293,60 @@ def test_equal_calibrations_share_one_rig_object(pairs) -> None:  # type: ignore
 
 def test_a_fallback_on_disagreeing_detections_is_not_measured() -> None:
     """A rendered failure (the bench's blue repeat bead, render seed 3453286611, trial 3): the stripe misses
-    the bead zone, the shipped cascade's left and right points disagree, and the fallback to them read a
-    5.68 mm bead for 8.23 mm. Now not measured; the other two trials are measured within 0.1 mm."""
+    the bead zone, the cascade's left and right points disagree, and the fallback to them read a 5.68 mm
+    bead for 8.23 mm. Now not measured. The detections are those the cascade shipped until 13 December made
+    (the one retrained since finds this bead well), replayed; the shipped cascade measures all three trials
+    within 0.1 mm."""
     from simulators.optics import SectionConfig, random_section_scene, render_pair_at
-    from station.measure.mtcnn import Cascade
+    from station.measure.mtcnn import Cascade, Detection
+
+    class Replayed:
+        """The earlier cascade's detections of trial 3 (key-point box, score, points, O-Net's regressed box,
+        which the stripe search uses): the left image first, then the right."""
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def detect(self, image: np.ndarray) -> list[Detection]:
+            self.calls += 1
+            if self.calls == 1:
+                box, score = (
+                    (654.4278007373214, 496.65059393644333, 740.2918790578842, 512.9222213029861),
+                    0.9939,
+                )
+                kp = [
+                    [697.0270550847054, 508.92222130298615],
+                    [658.4278007373214, 500.6642081141472],
+                    [736.2850331664085, 500.92386972904205],
+                    [658.4382615089417, 500.65059393644333],
+                    [736.2918790578842, 500.89450722932816],
+                ]
+                regressed = (649.6116958637722, 494.9933238327503, 744.8458853289485, 513.1573022305965)
+            else:
+                box, score = (
+                    (660.1743027567863, 527.2278717160225, 766.6111384630203, 544.6276340484619),
+                    0.9999,
+                )
+                kp = [
+                    [714.266342997551, 531.2278717160225],
+                    [664.1743027567863, 540.6276340484619],
+                    [762.6111384630203, 540.2811809778214],
+                    [664.1771549284458, 540.5091780424118],
+                    [762.5445889234543, 540.4024840593338],
+                ]
+                regressed = (652.8059183321893, 526.571017742157, 774.078288257122, 548.9481844902039)
+            return [Detection(box, score, np.array(kp), regressed)]
 
     cfg = SectionConfig()
     world, cam2base, rig, _, _ = random_section_scene(3453286611, glue="blue", bead_present=True, config=cfg)
     cascade = Cascade(intra_op_threads=1)
-    results = []
-    for k in range(3):
-        pair = render_pair_at(
-            world, cam2base, rig, np.random.default_rng([3453286611, k + 1]), effects=cfg.effects
-        )
-        results.append((pair.truth, BeadMeasurer(pair.stereo, cascade).measure(pair.left, pair.right)))
-    bad_truth, bad = results[2]
+    pairs = [
+        render_pair_at(world, cam2base, rig, np.random.default_rng([3453286611, k + 1]), effects=cfg.effects)
+        for k in range(3)
+    ]
+    bad = BeadMeasurer(pairs[2].stereo, Replayed()).measure(pairs[2].left, pairs[2].right)
     assert not bad.detected and {"fallback_refined", "lr_disagreement", "low_confidence"} <= set(bad.flags)
-    assert abs(bad.detections["rejected"]["width_mm"] - bad_truth["width_mm"]) > 1.0
-    for truth, res in results[:2]:
-        assert res.detected and abs(res.width_mm - truth["width_mm"]) < 0.1
+    assert abs(bad.detections["rejected"]["width_mm"] - pairs[2].truth["width_mm"]) > 1.0
+    for pair in pairs:
+        res = BeadMeasurer(pair.stereo, cascade).measure(pair.left, pair.right)
+        assert res.detected and abs(res.width_mm - pair.truth["width_mm"]) < 0.1
