@@ -99,6 +99,8 @@ class PipelineSettings:
     roi_margin_along: float = 0.3  # the stripe ROI: the detected box widened along the stripe by this ...
     roi_margin_across: float = 0.15  # ... and across it by this fraction of its size, each side
     roi_min_along_px: float = 40.0  # at least this much substrate beside the box, each side
+    # a side without substrate beside its toe: measured once more with the ROI this much wider each side
+    roi_retry_along: float = 0.3
     min_score: float = 0.5
     low_contrast_grey: float = 30.0  # median stripe contrast below this: "low_contrast"
     saturated_fraction: float = 0.25  # more stripe points than this saturated: "saturation"
@@ -265,6 +267,11 @@ def _roi(
     return x1 - mx, y1 - my, x2 + mx, y2 + my
 
 
+def _sides_unseen(section: Section) -> int:
+    """How many of the section's two sides show no substrate beside their toe."""
+    return sum(f.endswith("_substrate_not_visible") for f in section.flags)
+
+
 def _orientation(kp: FloatArray | None, box: tuple[float, float, float, float]) -> str:
     if kp is not None and np.all(np.isfinite(kp)):
         return stripe_axis(kp[E] - kp[D])
@@ -420,28 +427,30 @@ class BeadMeasurer:
             return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, score, clock, 1.0)
 
         # --- ours: the stripe inside the detected regions
-        margins = (cfg.roi_margin_along, cfg.roi_margin_across, cfg.roi_min_along_px)
-        curve_l = extract_centres(left, _roi(det_l.box_px, axis_l, *margins), axis=axis_l)
-        curve_r = extract_centres(right, _roi(det_r.box_px, axis_r, *margins), axis=axis_r)
-        clock.lap("stripe")
+        curve_l, curve_r, cloud, section = self._profile(
+            left, right, det_l.box_px, det_r.box_px, axis_l, axis_r, kp_paper_mm, cfg.roi_margin_along, clock
+        )
+        if section is not None and cfg.roi_retry_along > 0 and _sides_unseen(section):
+            # A side without substrate next to its toe: a box short of the bead (one cascade box in ~700 came
+            # 57 px short and put a toe 0.9 mm inside) cuts the stripe there. Once, with a wider ROI; kept if
+            # it sees more of the substrate.
+            wider = self._profile(
+                left,
+                right,
+                det_l.box_px,
+                det_r.box_px,
+                axis_l,
+                axis_r,
+                kp_paper_mm,
+                cfg.roi_margin_along + cfg.roi_retry_along,
+                clock,
+            )
+            if wider[3] is not None and _sides_unseen(wider[3]) < _sides_unseen(section):
+                curve_l, curve_r, cloud, section = wider
+                flags.append("roi_widened")
         # each a median or mean over the centres: taken once, for the flags and the quality
         contrast = min(curve_l.median_contrast, curve_r.median_contrast)
         flags += self._stripe_flags(curve_l, curve_r, contrast)
-        cloud = triangulate_stripes(
-            self.rig, curve_l, curve_r, plane_tol_mm=cfg.toes.plane_tol_mm, mono_agree_px=cfg.mono_agree_px
-        )
-        clock.lap("match")
-        section = None
-        if len(cloud.points_mm) >= cfg.min_stripe_points:
-            toe_cfg = replace(cfg.toes, blur_mm=self._blur_mm(cloud, curve_l, curve_r))
-            section = safe_analyse_section(
-                cloud.points_mm,
-                initial_keypoints_mm=kp_paper_mm,
-                settings=toe_cfg,
-                from_left=cloud.from_left,  # a gap toe from each camera's own sub-pixel stripe end
-                run_end_mm=cloud.run_end_mm,
-            )
-        clock.lap("section")
         unreliable = section is not None and any(
             f.endswith(("_toe_not_found", "_toe_in_unseeded_gap")) for f in section.flags
         )
@@ -576,6 +585,42 @@ class BeadMeasurer:
         except ValueError:
             return False
         return bool(detected > 0.0 and measured < self.settings.min_height_ratio * detected)
+
+    def _profile(
+        self,
+        left: NDArray[np.uint8],
+        right: NDArray[np.uint8],
+        box_l: tuple[float, float, float, float],
+        box_r: tuple[float, float, float, float],
+        axis_l: str,
+        axis_r: str,
+        kp_paper_mm: FloatArray | None,
+        along: float,
+        clock: _Clock,
+    ) -> tuple[StripeCurve, StripeCurve, StripeCloud, Section | None]:
+        """Stripe centres in both ROIs (the boxes widened by ``along`` each side), the stereo cloud and the
+        section found in it (None: too few points)."""
+        cfg = self.settings
+        margins = (along, cfg.roi_margin_across, cfg.roi_min_along_px)
+        curve_l = extract_centres(left, _roi(box_l, axis_l, *margins), axis=axis_l)
+        curve_r = extract_centres(right, _roi(box_r, axis_r, *margins), axis=axis_r)
+        clock.lap("stripe")
+        cloud = triangulate_stripes(
+            self.rig, curve_l, curve_r, plane_tol_mm=cfg.toes.plane_tol_mm, mono_agree_px=cfg.mono_agree_px
+        )
+        clock.lap("match")
+        section = None
+        if len(cloud.points_mm) >= cfg.min_stripe_points:
+            toe_cfg = replace(cfg.toes, blur_mm=self._blur_mm(cloud, curve_l, curve_r))
+            section = safe_analyse_section(
+                cloud.points_mm,
+                initial_keypoints_mm=kp_paper_mm,
+                settings=toe_cfg,
+                from_left=cloud.from_left,  # a gap toe from each camera's own sub-pixel stripe end
+                run_end_mm=cloud.run_end_mm,
+            )
+        clock.lap("section")
+        return curve_l, curve_r, cloud, section
 
     def _blur_mm(self, cloud: StripeCloud, curve_l: StripeCurve, curve_r: StripeCurve) -> float:
         """The image blur (stripe sigma and the ridge detector's smoothing) as a length in the section."""

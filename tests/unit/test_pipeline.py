@@ -350,3 +350,61 @@ def test_a_fallback_on_disagreeing_detections_is_not_measured() -> None:
     for pair in pairs:
         res = BeadMeasurer(pair.stereo, cascade).measure(pair.left, pair.right)
         assert res.detected and abs(res.width_mm - pair.truth["width_mm"]) < 0.1
+
+
+def test_a_side_without_substrate_is_measured_again_with_a_wider_roi() -> None:
+    """A rendered failure (the bench's white repeat bead, render seed 4096829735, trial 2): both cascade boxes
+    end short of the 12.9 mm bead's right toe (the right image's by 57 px), so the stripe ROI cuts the
+    substrate there and the toe landed 0.9 mm inside. Measured once more with a wider ROI it is found. The
+    detections are the shipped cascade's of 13 December, replayed."""
+    from simulators.optics import SectionConfig, random_section_scene, render_pair_at
+    from station.measure.mtcnn import Detection
+
+    left = Detection(
+        (334.0247505903244, 552.338306427002, 513.8760786056519, 585.0809216499329),
+        0.9989,
+        np.array(
+            [
+                [416.56258726119995, 581.0809216499329],
+                [338.02495473623276, 556.531497001648],
+                [509.87607860565186, 556.9960556030273],
+                [338.0247505903244, 556.338306427002],
+                [509.8753991127014, 556.7494950294495],
+            ]
+        ),
+        (327.295476436615, 545.700391292572, 526.3363264799118, 587.2341585159302),
+    )
+    right = Detection(
+        (350.2803363800049, 455.2284870147705, 508.4421501159668, 484.6342315673828),
+        0.9982,
+        np.array(
+            [
+                [423.6684684753418, 459.2284870147705],
+                [354.2803363800049, 480.45277404785156],
+                [504.4387397766113, 479.46326065063477],
+                [354.2828426361084, 480.6342315673828],
+                [504.4421501159668, 479.6263618469238],
+            ]
+        ),
+        (349.3752727508545, 455.65807342529297, 522.0992584228516, 486.61817169189453),
+    )
+
+    class Replayed:
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def detect(self, image: np.ndarray) -> list[Detection]:
+            self.calls += 1
+            return [left if self.calls == 1 else right]
+
+    cfg = SectionConfig()
+    world, cam2base, rig, _, _ = random_section_scene(4096829735, glue="white", bead_present=True, config=cfg)
+    pair = render_pair_at(world, cam2base, rig, np.random.default_rng([4096829735, 2]), effects=cfg.effects)
+    truth_mm = pair.truth["width_mm"]
+    once = BeadMeasurer(pair.stereo, Replayed(), PipelineSettings(roi_retry_along=0.0)).measure(
+        pair.left, pair.right
+    )
+    assert "right_substrate_not_visible" in once.flags and truth_mm - once.width_mm > 0.5
+    res = BeadMeasurer(pair.stereo, Replayed()).measure(pair.left, pair.right)
+    assert "roi_widened" in res.flags and "right_substrate_not_visible" not in res.flags
+    assert res.detected and abs(res.width_mm - truth_mm) < 0.2
