@@ -165,6 +165,14 @@ class MemoDetector:
         return self._cache[key]
 
 
+def _measurable(truth: dict[str, Any]) -> bool:
+    """A render with a bead whose truth has finite width and height (a NaN truth would poison the means)."""
+    width, height = truth.get("width_mm"), truth.get("height_mm")
+    return bool(truth.get("bead_present")) and all(
+        v is not None and np.isfinite(float(v)) for v in (width, height)
+    )
+
+
 def _measure(
     method: str, measurer: dict[str, BeadMeasurer], calib: StereoCalibration, left: Any, right: Any
 ) -> SectionResult:
@@ -272,7 +280,7 @@ def run_accuracy(
         except Exception as exc:  # a renderer bug must not end a long run; it is counted and reported
             render_errors.append(f"section {i}: {type(exc).__name__}: {exc}")
             continue
-        if not pair.truth.get("bead_present") or pair.truth.get("width_mm") is None:
+        if not _measurable(pair.truth):
             skipped += 1
             continue
         calib = estimated if estimated is not None else pair.stereo
@@ -316,7 +324,7 @@ def run_accuracy(
             except Exception as exc:
                 render_errors.append(f"repeat bead {j} render {k}: {type(exc).__name__}: {exc}")
                 break
-            if not pair.truth.get("bead_present") or pair.truth.get("width_mm") is None:
+            if not _measurable(pair.truth):
                 break
             calib = estimated if estimated is not None else pair.stereo
             meas = measurers_for(calib)

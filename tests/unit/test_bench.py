@@ -147,3 +147,24 @@ def test_the_repeatability_beads_do_not_depend_on_the_number_of_sections() -> No
     assert one["repeat_beads"][0]["methods"] == three["repeat_beads"][0]["methods"]
     with pytest.raises(ConfigError, match="--n"):
         run_accuracy(-1, 7)
+
+
+def test_a_render_with_a_nan_truth_is_skipped_not_averaged(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A renderer bug once gave a bead with NaN toe, box and width (fixed since); the bench must not average
+    it into a table, and counts it with the renders that hold no complete section."""
+    import simulators.optics as optics
+
+    real = optics.render_random_section
+    calls = {"n": 0}
+
+    def first_nan(*args: object, **kwargs: object) -> object:
+        pair = real(*args, **kwargs)  # type: ignore[arg-type]
+        calls["n"] += 1
+        if calls["n"] == 1:
+            pair.truth.update(width_mm=float("nan"), height_mm=float("nan"))
+        return pair
+
+    monkeypatch.setattr(optics, "render_random_section", first_nan)
+    doc = run_accuracy(2, 5, glues=("white",), methods=("ours",), repeats=0)
+    assert doc["n_skipped_no_complete_section"] >= 1 and doc["n_measured_sections"] <= 1
+    assert all(r["mae_mm"] is None or np.isfinite(r["mae_mm"]) for r in doc["rows"])
