@@ -486,9 +486,8 @@ def subpixel_run_ends(
     for c in (0, 1):
         base = p[:, c : c + 1] + u[None, :] * t_out[:, c : c + 1]  # ends x u
         q = base[:, :, None] + offsets[None, None, :] * nrm[:, c, None, None]
-        maps.append(q.reshape(n_e * n_u, -1).astype(np.float32))
-    vals = cv2.remap(raw, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    vals = np.asarray(vals, dtype=np.float32).reshape(n_e, n_u, -1)
+        maps.append(q.astype(np.float32).ravel())
+    vals = _remap_points(raw, maps[0], maps[1]).reshape(n_e, n_u, -1)
     bg = vals[:, :, len(v) :].sum(axis=2) / np.float32(len(vb))
     across = vals[:, :, : len(v)] - bg[:, :, None]  # ends x u x v: the light across, background removed
     light = across.sum(axis=2)  # ends x u
@@ -520,6 +519,34 @@ def subpixel_run_ends(
     good = bright & hit20 & hit50 & (np.abs(u_e) <= max_shift_px)
     out[idx[good]] = p[good] + u_e[good, None] * t_out[good]
     return out, out_dir
+
+
+_REMAP_SIDE = 4096  # cv2.remap takes maps under 32767 (SHRT_MAX) rows and columns
+
+
+def _remap_points(
+    raw: NDArray[np.float32], xs: NDArray[np.float32], ys: NDArray[np.float32]
+) -> NDArray[np.float32]:
+    """Bilinear samples of ``raw`` at the points (xs, ys) (edge pixels replicated), as float32.
+
+    The points go to OpenCV as rows of at most ``_REMAP_SIDE``: as one map row per run end and step, a ROI
+    with over a thousand run ends (a noisy frame) passed 32,767 rows and OpenCV refused it.
+    """
+    n = len(xs)
+    if n == 0:
+        return np.zeros(0, dtype=np.float32)
+    rows = -(-n // _REMAP_SIDE)
+    width = min(n, _REMAP_SIDE)
+    pad = rows * width - n
+    mx = np.concatenate([xs, np.zeros(pad, np.float32)]).reshape(rows, width)
+    my = np.concatenate([ys, np.zeros(pad, np.float32)]).reshape(rows, width)
+    out = np.empty((rows, width), dtype=np.float32)
+    for r0 in range(0, rows, _REMAP_SIDE):
+        r1 = min(r0 + _REMAP_SIDE, rows)
+        out[r0:r1] = cv2.remap(
+            raw, mx[r0:r1], my[r0:r1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        ).reshape(r1 - r0, width)
+    return out.ravel()[:n]
 
 
 def _line_centroids(

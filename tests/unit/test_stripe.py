@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -618,3 +619,39 @@ def test_continuations_from_the_step_1b_plane_points_equal_their_own_ray_plane_p
     monkeypatch.setattr(stripe_mod, "_own_run_continuations", both)
     triangulate_stripes(rig, curve_l, curve_r)
     assert len(calls) == 2 and sum(calls) >= 3  # both cameras looked, and the occluded side added points
+
+
+def test_many_run_ends_in_one_roi_give_sub_pixel_ends_not_an_opencv_error() -> None:
+    """Over a thousand run ends in one ROI (a false detection on a noisy frame) once passed cv2.remap's
+    32,767-row limit in the sub-pixel run ends; the bench stopped on it."""
+    from station.measure.stripe import _remap_points, subpixel_run_ends
+
+    raw = np.zeros((120, 1210), np.float32)
+    points = []
+    for row in range(10, 110, 10):  # 10 rows x 120 runs of 3 centres: 2,400 run ends
+        for c0 in range(4, 1204, 10):
+            raw[row - 1 : row + 2, c0 : c0 + 3] = np.array([[60.0], [200.0], [60.0]], np.float32)
+            points += [(c0 + k, float(row)) for k in range(3)]
+    pts = np.array(points)
+    normals = np.tile([0.0, 1.0], (len(pts), 1))
+    ends, directions = subpixel_run_ends(raw, pts, normals, 3.0, 1.0)
+    assert ends.shape == (len(pts), 2) and int(np.count_nonzero(np.isfinite(directions[:, 0]))) >= 2000
+    # the chunked sampling equals OpenCV's own, point by point
+
+    rng = np.random.default_rng(0)
+    raw = rng.uniform(0, 255, (50, 60)).astype(np.float32)
+    xs = rng.uniform(-2, 62, 40000).astype(np.float32)
+    ys = rng.uniform(-2, 52, 40000).astype(np.float32)
+    want = np.concatenate(
+        [
+            cv2.remap(
+                raw,
+                xs[i : i + 1000][None],
+                ys[i : i + 1000][None],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            )[0]
+            for i in range(0, 40000, 1000)
+        ]
+    )
+    assert np.array_equal(_remap_points(raw, xs, ys), want)
