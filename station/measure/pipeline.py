@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -343,8 +344,9 @@ class BeadMeasurer:
         with np.errstate(all="ignore"):
             try:
                 return self._measure(left, right)
-            except (np.linalg.LinAlgError, FloatingPointError) as exc:
-                # A numerically degenerate frame (noise, a few collinear centres): a result, not a traceback.
+            except (np.linalg.LinAlgError, FloatingPointError, cv2.error) as exc:
+                # A numerically degenerate frame (noise, a few collinear centres), or one OpenCV refuses
+                # (over a thousand run ends in one ROI once passed a size limit): a result, not a traceback.
                 failed = SectionResult(detected=False, method=cfg.method, flags=["measurement_failed"])
                 failed.detections = {"error": f"{type(exc).__name__}: {exc}"}
                 return failed

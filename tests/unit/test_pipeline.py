@@ -408,3 +408,20 @@ def test_a_side_without_substrate_is_measured_again_with_a_wider_roi() -> None:
     res = BeadMeasurer(pair.stereo, Replayed()).measure(pair.left, pair.right)
     assert "roi_widened" in res.flags and "right_substrate_not_visible" not in res.flags
     assert res.detected and abs(res.width_mm - truth_mm) < 0.2
+
+
+def test_an_opencv_refusal_inside_the_measurement_is_a_failed_result(pairs, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """An OpenCV error deep in a stage (cv2.remap once refused over a thousand run ends in one ROI) ends that
+    section as ``measurement_failed`` with the error kept, not the run with a traceback."""
+    import cv2
+
+    import station.measure.pipeline as pipeline_mod
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise cv2.error("remap: dst.rows < SHRT_MAX")
+
+    monkeypatch.setattr(pipeline_mod, "extract_centres", refuse)
+    pair = pairs[0]
+    res = BeadMeasurer(pair.stereo, primed(pair)).measure(pair.left, pair.right)
+    assert not res.detected and res.flags == ["measurement_failed"]
+    assert "remap" in res.detections["error"]
