@@ -429,24 +429,16 @@ class BeadMeasurer:
             return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, score, clock, 1.0)
 
         # --- ours: the stripe inside the detected regions
-        curve_l, curve_r, cloud, section = self._profile(
-            left, right, det_l.box_px, det_r.box_px, axis_l, axis_r, kp_paper_mm, cfg.roi_margin_along, clock
-        )
+        def profile(along: float) -> tuple[StripeCurve, StripeCurve, StripeCloud, Section | None]:
+            boxes = (det_l.box_px, det_r.box_px)
+            return self._profile(left, right, boxes, (axis_l, axis_r), kp_paper_mm, along, clock)
+
+        curve_l, curve_r, cloud, section = profile(cfg.roi_margin_along)
         if section is not None and cfg.roi_retry_along > 0 and _sides_unseen(section):
             # A side without substrate next to its toe: a box short of the bead (one cascade box in ~700 came
             # 57 px short and put a toe 0.9 mm inside) cuts the stripe there. Once, with a wider ROI; kept if
             # it sees more of the substrate.
-            wider = self._profile(
-                left,
-                right,
-                det_l.box_px,
-                det_r.box_px,
-                axis_l,
-                axis_r,
-                kp_paper_mm,
-                cfg.roi_margin_along + cfg.roi_retry_along,
-                clock,
-            )
+            wider = profile(cfg.roi_margin_along + cfg.roi_retry_along)
             if wider[3] is not None and _sides_unseen(wider[3]) < _sides_unseen(section):
                 curve_l, curve_r, cloud, section = wider
                 flags.append("roi_widened")
@@ -592,17 +584,16 @@ class BeadMeasurer:
         self,
         left: NDArray[np.uint8],
         right: NDArray[np.uint8],
-        box_l: tuple[float, float, float, float],
-        box_r: tuple[float, float, float, float],
-        axis_l: str,
-        axis_r: str,
+        boxes: tuple[tuple[float, float, float, float], tuple[float, float, float, float]],
+        axes: tuple[str, str],
         kp_paper_mm: FloatArray | None,
         along: float,
         clock: _Clock,
     ) -> tuple[StripeCurve, StripeCurve, StripeCloud, Section | None]:
-        """Stripe centres in both ROIs (the boxes widened by ``along`` each side), the stereo cloud and the
-        section found in it (None: too few points)."""
+        """Stripe centres in both ROIs (the left and right boxes widened by ``along`` each side), the stereo
+        cloud and the section found in it (None: too few points)."""
         cfg = self.settings
+        (box_l, box_r), (axis_l, axis_r) = boxes, axes
         margins = (along, cfg.roi_margin_across, cfg.roi_min_along_px)
         curve_l = extract_centres(left, _roi(box_l, axis_l, *margins), axis=axis_l)
         curve_r = extract_centres(right, _roi(box_r, axis_r, *margins), axis=axis_r)
