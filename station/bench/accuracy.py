@@ -78,15 +78,21 @@ def machine_info() -> dict[str, Any]:
 
 
 def make_detector(
-    model_dir: str | None, *, fallback_sigma_px: float, seed: int, stand_in: bool = False
+    model_dir: str | None,
+    *,
+    fallback_sigma_px: float,
+    seed: int,
+    stand_in: bool = False,
+    keypoint_passes: Sequence[float] | None = None,
 ) -> tuple[Any, str]:
-    """The cascade from ``model_dir`` (or the shipped models); without models, or with ``stand_in``, the
-    perturbed-truth stand-in (true key points + ``fallback_sigma_px`` noise).
+    """The cascade from ``model_dir`` (or the shipped models) as the pipeline runs it
+    (``measurement_cascade``; ``keypoint_passes``: L-Net passes instead of none); without models, or
+    with ``stand_in``, the perturbed-truth stand-in (true key points + ``fallback_sigma_px`` noise).
 
     Returns (detector, description). The stand-in is said so in every output: its figures show the
     measurement stages with an unbiased coarse stage, not the product.
     """
-    from station.measure.mtcnn import Cascade, default_model_dir
+    from station.measure.mtcnn import default_model_dir, measurement_cascade
 
     if stand_in:
         from station.bench.synthetic import PerturbedTruthDetector
@@ -96,7 +102,11 @@ def make_detector(
         )
     path = Path(model_dir) if model_dir else default_model_dir()
     if all((path / f"{n}.onnx").is_file() for n in ("pnet", "rnet", "onet")):
-        return Cascade(path, intra_op_threads=1), f"mtcnn:{path}"
+        if keypoint_passes is None:
+            return measurement_cascade(path), f"mtcnn:{path}"
+        passes = tuple(keypoint_passes)
+        name = f"mtcnn:{path} (L-Net passes {list(passes)})"
+        return measurement_cascade(path, keypoint_passes=passes), name
     if model_dir:
         raise ConfigError(f"{path}: no pnet.onnx, rnet.onnx and onet.onnx there (the cascade's model folder)")
     from station.bench.synthetic import PerturbedTruthDetector
@@ -210,6 +220,7 @@ def run_accuracy(
     stand_in: bool = False,
     effects: dict[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
+    keypoint_passes: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """Render ``n`` sections (glues in turn), measure them with every method, and tabulate.
 
@@ -253,7 +264,11 @@ def run_accuracy(
     elif calibration != "true":
         raise ConfigError(f"--calibration must be 'true' or 'estimated', got {calibration!r}")
     inner, detector_name = make_detector(
-        model_dir, fallback_sigma_px=fallback_sigma_px, seed=seed, stand_in=stand_in
+        model_dir,
+        fallback_sigma_px=fallback_sigma_px,
+        seed=seed,
+        stand_in=stand_in,
+        keypoint_passes=keypoint_passes,
     )
     detector = MemoDetector(inner)
     samples: list[_Sample] = []

@@ -86,9 +86,12 @@ def bench_render(count: int, seed: int) -> dict[str, Any]:
 def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[str, Any]:
     """The MTCNN cascade on both images of ``count`` rendered pairs: per image and per stage, one thread.
 
-    ``wall`` / ``cpu``: ``Cascade.detect`` as the pipeline calls it for the left image. The stages are timed
-    as ``detect`` runs them (one integral image shared by the P-Net band levels and the R-Net / O-Net crops):
-    ``prep`` = stripe band + integral image, ``pnet`` = stage 1 (pyramid, P-Net, NMS), ``rnet``, ``onet``.
+    ``wall`` / ``cpu``: ``Cascade.detect`` with the folder's settings, L-Net passes included (the
+    measurement pipeline runs without them: ``measurement_cascade``, the ``lnet`` stage less). The stages
+    are timed as ``detect`` runs them (one integral image shared by the P-Net band levels and the
+    R-Net / O-Net crops):
+    ``prep`` = stripe band + integral image, ``pnet`` = stage 1 (pyramid, P-Net, NMS), ``rnet``, ``onet``,
+    ``lnet`` = the L-Net passes over O-Net's key points (0 without L-Net).
     ``detect_in``: the right image searched only where the left detection can appear (pipeline.py's
     epipolar region of the left box), as the pipeline does for every pair with a left detection.
     ``detect_near``: R-Net / O-Net alone on squares of the left box's size there (``stereo_near``).
@@ -104,8 +107,8 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
     images = [im for pair in pairs for im in (pair.left, pair.right)]
     cascade.detect(images[0])  # warm the sessions
     wall, cpu = [], []
-    stages: dict[str, list[float]] = {"pnet": [], "rnet": [], "onet": []}
-    stages_cpu: dict[str, list[float]] = {"prep": [], "pnet": [], "rnet": [], "onet": []}
+    stages: dict[str, list[float]] = {"pnet": [], "rnet": [], "onet": [], "lnet": []}
+    stages_cpu: dict[str, list[float]] = {"prep": [], "pnet": [], "rnet": [], "onet": [], "lnet": []}
     candidates: dict[str, list[int]] = {"pnet": [], "rnet": []}
     for image in images:
         c0, t0 = time.process_time(), time.perf_counter()
@@ -121,12 +124,15 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
         c2, t2 = time.process_time(), time.perf_counter()
         b2 = cascade.stage2(prepared, b1, integral)
         c3, t3 = time.process_time(), time.perf_counter()
-        cascade.stage3(prepared, b2, integral)
+        b3, points = cascade.stage3(prepared, b2, integral)
         c4, t4 = time.process_time(), time.perf_counter()
+        cascade.refine_keypoints(prepared, b3, points, integral)
+        c5, t5 = time.process_time(), time.perf_counter()
         for name, c_s, t_s in (
             ("pnet", c2 - c1, t2 - t1),
             ("rnet", c3 - c2, t3 - t2),
             ("onet", c4 - c3, t4 - t3),
+            ("lnet", c5 - c4, t5 - t4),
         ):
             stages[name].append(t_s)
             stages_cpu[name].append(c_s)

@@ -33,6 +33,7 @@ def _accuracy(args: argparse.Namespace) -> int:
         stand_in=args.stand_in is not None,
         effects=_effects(args.effects),
         progress=progress,
+        keypoint_passes=args.keypoint_passes,
     )
     if args.json:
         emit_json(doc)
@@ -140,6 +141,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="with --calibration estimated: a stereo.yaml to use (default: calibrate from rendered boards)",
     )
     acc.add_argument("--models", default=None, help="cascade model folder (default: the shipped models)")
+    acc.add_argument(
+        "--keypoint-passes",
+        type=float,
+        nargs="*",
+        metavar="SHARE",
+        default=None,
+        help="run the cascade's L-Net passes (patch side / box side) as `station mtcnn` does; default: "
+        "none, as the measurement pipeline runs it",
+    )
     acc.add_argument(
         "--stand-in",
         type=float,

@@ -28,13 +28,13 @@ def _read_mono(path: str, field_name: str) -> Any:
 
 def _run(args: argparse.Namespace) -> int:
     from station.calibration.files import load_stereo
-    from station.measure.mtcnn import Cascade, default_model_dir
+    from station.measure.mtcnn import default_model_dir, measurement_cascade
     from station.measure.pipeline import BeadMeasurer, PipelineSettings
 
     left = _read_mono(args.left, "left image")
     right = _read_mono(args.right, "right image")
     calibration = load_stereo(args.stereo)
-    cascade = Cascade(args.models or default_model_dir())
+    cascade = measurement_cascade(args.models or default_model_dir())
     measurer = BeadMeasurer(calibration, cascade, PipelineSettings(method=args.method))
     result = measurer.measure(left, right)
     doc = result.to_dict()

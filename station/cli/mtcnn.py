@@ -35,7 +35,12 @@ def _cascade(args: argparse.Namespace) -> Cascade:
     thresholds = args.thresholds
     if thresholds is not None and not all(0.0 <= t <= 1.0 for t in thresholds):
         raise InputError(f"--thresholds: expected 3 probabilities in [0, 1] (P R O), got {list(thresholds)}")
-    return Cascade(folder, min_size_px=args.min_size, thresholds=thresholds, factor=args.factor)
+    passes = args.keypoint_passes
+    if passes is not None and not all(0.05 <= v <= 1.0 for v in passes):
+        raise InputError(f"--keypoint-passes: expected shares of the box side in [0.05, 1], got {passes}")
+    return Cascade(
+        folder, min_size_px=args.min_size, thresholds=thresholds, factor=args.factor, keypoint_passes=passes
+    )
 
 
 def read_image(path: str, channels: int) -> np.ndarray:
@@ -159,6 +164,15 @@ def _cascade_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--factor", type=float, default=None, help="pyramid scale factor in (0, 1) (default 0.709)"
+    )
+    p.add_argument(
+        "--keypoint-passes",
+        type=float,
+        nargs="*",
+        metavar="SHARE",
+        default=None,
+        help="L-Net passes (patch side / box side) where the folder has lnet.onnx; no value: O-Net's key "
+        "points as published (default: the models' cascade.json)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON document")
 

@@ -29,6 +29,15 @@ def _mtcnn(args: argparse.Namespace) -> int:
         ) from exc
     if not 0.0 <= args.landmark_reach <= 1.0:
         raise InputError(f"--landmark-reach must lie in [0, 1] crop sides, got {args.landmark_reach}")
+    if args.lnet_per_bead < 0 or args.lnet_epochs <= 0:
+        raise InputError(
+            "--lnet-per-bead must be >= 0 and --lnet-epochs > 0, "
+            f"got {args.lnet_per_bead} and {args.lnet_epochs}"
+        )
+    if not args.keypoint_passes or not all(0.05 <= v <= 1.0 for v in args.keypoint_passes):
+        raise InputError(
+            f"--keypoint-passes takes shares of the box side in [0.05, 1], got {args.keypoint_passes}"
+        )
     work = Path(args.work_dir) if args.work_dir else Path(tempfile.mkdtemp(prefix="mtcnn-train-"))
     config = TrainConfig(
         out_dir=Path(args.out),
@@ -45,6 +54,9 @@ def _mtcnn(args: argparse.Namespace) -> int:
         thresholds=tuple(args.thresholds),
         threads=args.threads,
         landmark_reach=args.landmark_reach,
+        lnet_per_bead=args.lnet_per_bead,
+        lnet_epochs=args.lnet_epochs,
+        keypoint_passes=tuple(args.keypoint_passes),
         command="station " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
     )
     provenance = train_cascade(config)
@@ -64,7 +76,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("train", help="offline training of the measurement models (needs the 'train' extra)")
     verbs = p.add_subparsers(dest="train_verb", metavar="MODEL", required=True)
     m = verbs.add_parser(
-        "mtcnn", help="train P-Net, R-Net and O-Net on rendered stripe pairs and export ONNX"
+        "mtcnn", help="train P-Net, R-Net, O-Net (and L-Net) on rendered stripe pairs and export ONNX"
     )
     m.add_argument(
         "--out", required=True, help="model folder to write (pnet/rnet/onet.onnx, provenance.json)"
@@ -92,6 +104,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         type=float,
         default=0.0,
         help="landmark samples may have key points this many crop sides outside the crop (0: all inside)",
+    )
+    m.add_argument(
+        "--lnet-per-bead",
+        type=int,
+        default=0,
+        help="L-Net, the key-point stage after O-Net: patch samples per training bead (0: no L-Net)",
+    )
+    m.add_argument("--lnet-epochs", type=int, default=12, help="L-Net epochs")
+    m.add_argument(
+        "--keypoint-passes",
+        type=float,
+        nargs="+",
+        default=[0.5, 0.25],
+        help="L-Net passes at run time: patch side as a share of O-Net's box side, one value per pass",
     )
     m.add_argument("--json", action="store_true", help="print the provenance document")
     m.set_defaults(handler=_mtcnn)

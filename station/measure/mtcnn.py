@@ -56,6 +56,7 @@ import onnxruntime as ort
 
 from station.errors import ErrorCode, InputError, StationError
 from station.measure.band import BandSettings, StripeBand, find_stripe_band
+from station.measure.lnet import LNET_FILE, KeypointNet
 from station.measure.mtcnn_boxes import (
     PNET_CELL_PX,
     area_level,
@@ -64,6 +65,7 @@ from station.measure.mtcnn_boxes import (
     cells_to_level_span,
     crop_patches,
     fix_boxes,
+    local_part,
     nms,
     normalise,
     pyramid_scales,
@@ -127,6 +129,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
         "band_margin": DEFAULT_BAND_MARGIN,
         "max_size_px": None,
         "keypoint_box_margin_px": None,
+        "keypoint_passes": [],
     }
     path = model_dir / SETTINGS_FILE
     if path.is_file():
@@ -144,6 +147,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             "band_margin",
             "max_size_px",
             "keypoint_box_margin_px",
+            "keypoint_passes",
         )
         settings.update({k: doc[k] for k in keys if k in doc})
     return settings
@@ -277,6 +281,7 @@ class Cascade:
         band_margin: float | None = None,
         max_size_px: float | None = None,
         keypoint_box_margin_px: float | None = None,
+        keypoint_passes: Sequence[float] | None = None,
     ) -> None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         defaults = read_settings(folder)
@@ -289,6 +294,9 @@ class Cascade:
         kp_margin = (
             defaults["keypoint_box_margin_px"] if keypoint_box_margin_px is None else keypoint_box_margin_px
         )
+        passes = tuple(defaults["keypoint_passes"] if keypoint_passes is None else keypoint_passes)
+        if not all(isinstance(v, int | float) and 0.05 <= float(v) <= 1.0 for v in passes):
+            raise InputError(f"keypoint_passes must be shares of the box side in [0.05, 1], got {passes}")
         if kp_margin is not None and not 0.0 <= float(kp_margin) <= 50.0:
             raise InputError(f"keypoint_box_margin_px must lie in [0, 50] px, got {kp_margin}")
         if max_size is not None and not float(max_size) >= min_size_px:
@@ -324,6 +332,20 @@ class Cascade:
             raise StationError(
                 f"{folder}: the three models disagree on the channel count", code=ErrorCode.CONFIG
             )
+        # L-Net passes over O-Net's key points (shares of the box side); () or no lnet.onnx: as published
+        self.lnet: KeypointNet | None = None
+        self.keypoint_passes: tuple[float, ...] = ()
+        lnet_path = folder / LNET_FILE
+        if passes and lnet_path.is_file() and self.onet.has_landmarks:
+            try:
+                tuned = tune_graph(lnet_path.read_bytes())  # exact, as for the other stages
+            except (OSError, ValueError, IndexError, UnicodeDecodeError) as exc:
+                raise StationError(
+                    f"cannot read ONNX model {lnet_path}: {exc}", code=ErrorCode.CONFIG, device="mtcnn"
+                ) from exc
+            session = _session(tuned, str(lnet_path), intra_op_threads)
+            self.lnet = KeypointNet(session, lnet_path, self.channels)
+            self.keypoint_passes = tuple(float(v) for v in passes)
 
     # -- stages (public so training can mine the detections of the earlier stages) --------------------
     def prepare(self, image: np.ndarray) -> np.ndarray:
@@ -576,15 +598,15 @@ class Cascade:
         first = np.column_stack([cx + shifts[:, 0], cy + shifts[:, 1]]) - 0.5 * side_px
         boxes = np.column_stack([first, first + side_px - 1.0, np.ones(len(shifts))])
         boxes[:, :4] = fix_boxes(boxes[:, :4])
-        window, offset, integral = _local_part(image, boxes)
+        window, offset, integral = local_part(image, boxes)
         boxes = self.stage2(window, boxes - offset, integral) + offset
         points: np.ndarray | None = None
         if boxes.shape[0] > 0:
-            window, offset, integral = _local_part(image, fix_boxes(boxes))
+            window, offset, integral = local_part(image, fix_boxes(boxes))
             boxes, points = self.stage3(window, boxes - offset, integral)
             boxes = boxes + offset
             if points is not None:
-                points = points + offset[0, :2].reshape(1, 1, 2)
+                points = self.refine_keypoints(image, boxes, points + offset[0, :2].reshape(1, 1, 2))
         return self._final(boxes, points)
 
     def _detect(
@@ -593,7 +615,38 @@ class Cascade:
         integral = cv2.integral(image)  # shared: banded pyramid levels and the R-Net / O-Net crops
         boxes = self.stage2(image, self.stage1(image, band, integral, window_px), integral)
         boxes, points = self.stage3(image, boxes, integral)
-        return self._final(boxes, points)
+        return self._final(boxes, self.refine_keypoints(image, boxes, points, integral))
+
+    def refine_keypoints(
+        self,
+        image: np.ndarray,
+        boxes: np.ndarray,
+        points: np.ndarray | None,
+        integral: np.ndarray | None = None,
+    ) -> np.ndarray | None:
+        """O-Net's key points after the L-Net passes (unchanged without L-Net); see station.measure.lnet."""
+        if self.lnet is None or points is None or points.shape[0] == 0:
+            return points
+        return self.lnet.refine(image, boxes, points, self.keypoint_passes, integral)
+
+
+# The measurement pipeline's cascade runs without the L-Net passes (measurement_cascade).
+MEASUREMENT_KEYPOINT_PASSES: tuple[float, ...] = ()
+
+
+def measurement_cascade(model_dir: Path | str | None = None, **settings: Any) -> Cascade:
+    """The cascade as the measurement pipeline runs it: one thread, O-Net's key points (no L-Net passes).
+
+    Why: the pipeline locates the toes and the apex from the stripe itself (toes.py), so it needs the
+    cascade's points only as a start. With L-Net's two passes (300 sections, seed 20261213) no ``ours``
+    width or height MAE moved by more than 2 um, while the time per pair went from 19.2-19.7 to 21.8-22.3 ms
+    (the 20 ms target). The paper's chain (``refined``) and the cascade alone do gain from L-Net (width MAE
+    white 0.48 -> 0.33 mm); ``station bench accuracy --keypoint-passes`` shows it. ``settings`` override
+    (a cell config's ``measure.params.cascade``).
+    """
+    options: dict[str, Any] = {"intra_op_threads": 1, "keypoint_passes": MEASUREMENT_KEYPOINT_PASSES}
+    options.update(settings)
+    return Cascade(model_dir, **options)
 
 
 def _box_0based(row: np.ndarray) -> tuple[float, float, float, float]:
@@ -615,21 +668,3 @@ def _detections(
         )
         for k in rows
     ]
-
-
-def _local_part(image: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The image part integer MATLAB boxes cover (clipped to the image), the offset (x, y, x, y, 0) that
-    moves them into it, and its integral image.
-
-    Crops of the shifted boxes from the part are those of the boxes from the whole image (up to float
-    rounding of the smaller integrals): where a box leaves the part it leaves the image, and the zero
-    padding is the same.
-    """
-    height, width = image.shape[:2]
-    c0 = min(width - 1, max(0, int(boxes[:, 0].min()) - 1))
-    r0 = min(height - 1, max(0, int(boxes[:, 1].min()) - 1))
-    c1 = max(c0 + 1, min(width, int(boxes[:, 2].max())))
-    r1 = max(r0 + 1, min(height, int(boxes[:, 3].max())))
-    part = np.ascontiguousarray(image[r0:r1, c0:c1])
-    offset = np.array([[c0, r0, c0, r0, 0.0]])
-    return part, offset, cv2.integral(part)

@@ -416,3 +416,58 @@ def _box_integrals(
     grid = upper[:, jx]  # ... then the columns: (rows + 1) x (cols + 1) corner integrals
     grid += (upper[:, jx + 1] - grid) * fx.reshape(1, -1, *extra)
     return grid[1:, 1:] - grid[:-1, 1:] - grid[1:, :-1] + grid[:-1, :-1]
+
+
+# ---------------------------------------------------------------------------------- key-point patches (L-Net)
+def keypoint_patch_boxes(points_px: np.ndarray, sides_px: np.ndarray) -> np.ndarray:
+    """Integer MATLAB boxes (1-based, inclusive) of the square patches L-Net reads around key points.
+
+    ``points_px`` N x K x 2 (0-based), ``sides_px`` N patch sides (px, rounded, at least 2). Returns
+    (N * K) x 4, point-major within each detection. The patch's first 0-based column is
+    round(x - side / 2), so a point decodes as side * t + that column (:func:`decode_keypoint_patches`),
+    the O-Net convention of px = w * t + x1 - 1.
+    """
+    n, k = points_px.shape[:2]
+    side = np.maximum(2, np.rint(np.asarray(sides_px, np.float64))).astype(np.int64)
+    first = np.rint(points_px - side[:, None, None] / 2.0).astype(np.int64)  # N x K x 2, 0-based
+    x1, y1 = first[..., 0] + 1, first[..., 1] + 1
+    s = np.broadcast_to(side[:, None], (n, k))
+    return np.stack([x1, y1, x1 + s - 1, y1 + s - 1], axis=-1).reshape(n * k, 4).astype(np.float64)
+
+
+def decode_keypoint_patches(boxes: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """L-Net output (N x 2K: x of each patch, then y) on :func:`keypoint_patch_boxes` -> N x K x 2 points."""
+    n, k = offsets.shape[0], offsets.shape[1] // 2
+    b = boxes.reshape(n, k, 4)
+    side = b[..., 2] - b[..., 0] + 1
+    px = side * offsets[:, :k] + b[..., 0] - 1
+    py = side * offsets[:, k:] + b[..., 1] - 1
+    return np.stack([px, py], axis=-1)
+
+
+def keypoint_targets(boxes: np.ndarray, truth_px: np.ndarray) -> np.ndarray:
+    """Training targets of :func:`decode_keypoint_patches`: truth N x K x 2 -> N x 2K (patch fractions)."""
+    n, k = truth_px.shape[:2]
+    b = boxes.reshape(n, k, 4)
+    side = b[..., 2] - b[..., 0] + 1
+    tx = (truth_px[..., 0] - (b[..., 0] - 1)) / side
+    ty = (truth_px[..., 1] - (b[..., 1] - 1)) / side
+    return np.concatenate([tx, ty], axis=1).astype(np.float32)
+
+
+def local_part(image: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The image part integer MATLAB boxes cover (clipped to the image), the offset (x, y, x, y, 0) that
+    moves them into it, and its integral image.
+
+    Crops of the shifted boxes from the part are those of the boxes from the whole image (up to float
+    rounding of the smaller integrals): where a box leaves the part it leaves the image, and the zero
+    padding is the same.
+    """
+    height, width = image.shape[:2]
+    c0 = min(width - 1, max(0, int(boxes[:, 0].min()) - 1))
+    r0 = min(height - 1, max(0, int(boxes[:, 1].min()) - 1))
+    c1 = max(c0 + 1, min(width, int(boxes[:, 2].max())))
+    r1 = max(r0 + 1, min(height, int(boxes[:, 3].max())))
+    part = np.ascontiguousarray(image[r0:r1, c0:c1])
+    offset = np.array([[c0, r0, c0, r0, 0.0]])
+    return part, offset, cv2.integral(part)

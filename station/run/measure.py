@@ -108,7 +108,7 @@ def build_measurer(loaded: Any, stereo: Any) -> tuple[Measurer, Path]:
     """The real pipeline for a cell: the MTCNN cascade from the config's model folder (default: the
     shipped models) and ``measure.params`` as pipeline settings (``method``, ``min_score``, ...)."""
     from station.errors import ConfigError
-    from station.measure.mtcnn import Cascade, default_model_dir
+    from station.measure.mtcnn import default_model_dir, measurement_cascade
     from station.measure.pipeline import BeadMeasurer, PipelineSettings
 
     cfg = loaded.config.measure
@@ -119,7 +119,10 @@ def build_measurer(loaded: Any, stereo: Any) -> tuple[Measurer, Path]:
         settings = PipelineSettings(**params)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{loaded.path}: field 'measure.params': {exc}") from exc
-    cascade = Cascade(model_dir, intra_op_threads=1, **cascade_params)
+    try:
+        cascade = measurement_cascade(model_dir, **cascade_params)
+    except TypeError as exc:  # an unknown key: name the field, not a traceback
+        raise ConfigError(f"{loaded.path}: field 'measure.params.cascade': {exc}") from exc
     pipeline = BeadMeasurer(stereo, cascade, settings)
 
     def measure(pair: FramePair) -> MeasureOutcome:

@@ -1,7 +1,8 @@
 """Export trained networks to ONNX following DESIGN.md 6.
 
 Input ``image`` (float32 NCHW, (x - 127.5) / 128); outputs ``prob``, ``bbox`` and, where the network
-has the head, ``landmarks``. P-Net gets dynamic batch/height/width, R-Net and O-Net a dynamic batch.
+has the head, ``landmarks`` (L-Net, the optional key-point stage: ``landmarks`` only). P-Net gets dynamic
+batch/height/width, R-Net, O-Net and L-Net a dynamic batch.
 """
 
 from __future__ import annotations
@@ -23,7 +24,10 @@ class _Heads(nn.Module):
         self.net = net
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        prob, bbox, lm = self.net(x)
+        out = self.net(x)
+        if isinstance(out, torch.Tensor):  # L-Net: the landmark head only
+            return (out,)
+        prob, bbox, lm = out
         return (prob, bbox) if lm is None else (prob, bbox, lm)
 
 
@@ -36,7 +40,7 @@ def export_onnx(net: nn.Module, stage: str, path: Path) -> Path:
     dummy = torch.zeros(1, channels, size, size)
     with torch.no_grad():
         outputs = wrapped(dummy)
-    names = ["prob", "bbox", "landmarks"][: len(outputs)]
+    names = ["landmarks"] if len(outputs) == 1 else ["prob", "bbox", "landmarks"][: len(outputs)]
     if stage == "pnet":
         axes: dict[str, dict[int, str]] = {"image": {0: "n", 2: "h", 3: "w"}}
         axes.update({n: {0: "n", 2: "oh", 3: "ow"} for n in names})

@@ -113,6 +113,42 @@ class ONet(nn.Module):
         return prob, self.dense6_2(x), lm
 
 
+class LNet(nn.Module):
+    """Key-point stage after O-Net (ours, after MTCNNv2's det4 'LNet'): five 48 x 48 patches, one around
+    each key point, in as five channels; out the ten point positions as fractions of their patches.
+
+    det4 slices its 24 x 24 patches into five branches; here one O-Net-sized trunk reads them together, so a
+    toe patch sees where its partner and the apex lie, at one trunk's cost. Landmark head only.
+    """
+
+    input_size_px = 48
+
+    def __init__(self, in_channels: int = 5) -> None:
+        super().__init__()
+        self.in_channels = in_channels
+        self.conv1 = nn.Conv2d(in_channels, 32, kernel_size=3)
+        self.prelu1 = nn.PReLU(32)
+        self.pool1 = nn.MaxPool2d(3, 2, ceil_mode=True)
+        self.conv2 = nn.Conv2d(32, 64, kernel_size=3)
+        self.prelu2 = nn.PReLU(64)
+        self.pool2 = nn.MaxPool2d(3, 2, ceil_mode=True)
+        self.conv3 = nn.Conv2d(64, 64, kernel_size=3)
+        self.prelu3 = nn.PReLU(64)
+        self.pool3 = nn.MaxPool2d(2, 2, ceil_mode=True)
+        self.conv4 = nn.Conv2d(64, 128, kernel_size=2)
+        self.prelu4 = nn.PReLU(128)
+        self.dense5 = nn.Linear(1152, 256)
+        self.prelu5 = nn.PReLU(256)
+        self.dense6 = nn.Linear(256, LANDMARK_VALUES)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.pool1(self.prelu1(self.conv1(x)))
+        x = self.pool2(self.prelu2(self.conv2(x)))
+        x = self.pool3(self.prelu3(self.conv3(x)))
+        x = self.prelu4(self.conv4(x))
+        return self.dense6(self.prelu5(self.dense5(x.flatten(1))))
+
+
 STAGES: dict[str, type[nn.Module]] = {"pnet": PNet, "rnet": RNet, "onet": ONet}
 
 

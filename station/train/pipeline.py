@@ -33,7 +33,9 @@ from station.measure.mtcnn_boxes import fix_boxes
 from station.train.evaluate import evaluate_cascade
 from station.train.export import export_onnx, snap_pre_pool_prelu
 from station.train.fit import FitConfig, fit, split
-from station.train.nets import build, parameter_count
+from station.train.lnet_fit import fit_lnet
+from station.train.lnet_samples import keypoint_samples
+from station.train.nets import LNet, build, parameter_count
 from station.train.samples import (
     SampleSet,
     Truth,
@@ -84,6 +86,11 @@ class TrainConfig:
     # landmark samples may have key points this many crop sides outside the crop (samples.landmarks_inside),
     # and R-Net / O-Net also take them from the mined boxes, the crops the cascade really feeds them
     landmark_reach: float = 0.0
+    # L-Net (station.measure.lnet): samples per training bead (0: no L-Net, the cascade as published),
+    # its epochs, and the run-time passes written to cascade.json (shares of O-Net's box side)
+    lnet_per_bead: int = 0
+    lnet_epochs: int = 12
+    keypoint_passes: tuple[float, ...] = (0.5, 0.25)
 
 
 def default_renderer() -> Renderer:
@@ -368,7 +375,13 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
                 "history": [asdict(h) for h in result.history],
             }
             cache.store(stage, upstream, models_dir, stages[stage])
-        for stage in ("pnet", "rnet", "onet"):  # the models as shipped: slopes a hair under 0 stored as 0
+        shipped = ["pnet", "rnet", "onet"]
+        if config.lnet_per_bead > 0:
+            stages["lnet"] = _lnet_stage(config, items, cache, models_dir, progress, timings)
+            shipped.append("lnet")
+        else:
+            (models_dir / "lnet.onnx").unlink(missing_ok=True)
+        for stage in shipped:  # the models as shipped: slopes a hair under 0 stored as 0
             path = models_dir / f"{stage}.onnx"
             snapped, n_snapped = snap_pre_pool_prelu(path.read_bytes())
             path.write_bytes(snapped)
@@ -381,6 +394,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             "band_margin": 0.0,  # only windows touching the stripe span (no detection lost, 500 pairs)
             "max_size_px": derive_max_size_px(bead_sides_px),
             "keypoint_box_margin_px": derive_keypoint_box_margin_px(items),
+            "keypoint_passes": list(config.keypoint_passes) if config.lnet_per_bead > 0 else [],
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}
@@ -393,6 +407,10 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
     config.out_dir.mkdir(parents=True, exist_ok=True)
     for name in ("pnet.onnx", "rnet.onnx", "onet.onnx", "cascade.json"):
         (config.out_dir / name).write_bytes((models_dir / name).read_bytes())
+    if config.lnet_per_bead > 0:
+        (config.out_dir / "lnet.onnx").write_bytes((models_dir / "lnet.onnx").read_bytes())
+    else:
+        (config.out_dir / "lnet.onnx").unlink(missing_ok=True)  # a stale L-Net would run with new stages
     timings["total_s"] = time.perf_counter() - t_start
     provenance = {
         "command": config.command,
@@ -406,6 +424,8 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
         "lr": config.lr,
         "batch_size": config.batch_size,
         "landmark_reach": config.landmark_reach,
+        "lnet_per_bead": config.lnet_per_bead,
+        "lnet_epochs": config.lnet_epochs,
         "threads": config.threads,
         "cascade": settings,
         "render_failures": render_failures,
@@ -416,6 +436,69 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
     }
     (config.out_dir / "provenance.json").write_text(json.dumps(provenance, indent=2, default=float) + "\n")
     return provenance
+
+
+def _lnet_stage(
+    config: TrainConfig,
+    items: list[tuple[np.ndarray, Truth]],
+    cache: StageCache,
+    models_dir: Path,
+    progress: Progress,
+    timings: dict[str, float],
+) -> dict[str, Any]:
+    """Train L-Net on patches around the training beads' true points (it needs no upstream stage)."""
+    doc = {
+        "stage": "lnet",
+        "seed": config.seed,
+        "pairs": config.train_pairs,
+        "per_bead": config.lnet_per_bead,
+        "epochs": config.lnet_epochs,
+        "lr": config.lr,
+        "batch": config.batch_size,
+        "val": config.val_fraction,
+    }
+    key = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+    record = cache.restore("lnet", key, models_dir)
+    if record is not None:
+        progress.console.log("lnet: identical stage found in the work folder cache, reused")
+        return {**record, "reused_from_cache": True}
+    t0 = time.perf_counter()
+    task = progress.add_task("lnet: patches", total=len(items), info="")
+    data = keypoint_samples(items, config.lnet_per_bead, config.seed + 17 * 3, lambda: progress.advance(task))
+    timings["lnet_samples_s"] = time.perf_counter() - t0
+    order = np.random.default_rng(config.seed).permutation(len(data))
+    n_val = round(len(data) * config.val_fraction)
+    train, val = data.subset(order[n_val:]), data.subset(order[:n_val])
+    net = LNet()
+    fc = FitConfig(epochs=config.lnet_epochs, batch_size=config.batch_size, lr=config.lr, seed=config.seed)
+    steps = max(1, -(-len(train) // fc.batch_size)) * fc.epochs
+    task = progress.add_task("lnet: train", total=steps, info="")
+
+    def on_step(step: int, total: int, info: dict[str, float]) -> None:
+        if "epoch_end" in info:
+            progress.console.log(
+                f"lnet epoch {int(info['epoch'])}: loss {info['train_loss']:.5f}"
+                f" val lm {info['val_lm_mse']:.5f}"
+            )
+            return
+        progress.update(task, completed=step, info=f"ep {int(info['epoch'])} loss {info['loss']:.4f}")
+
+    t0 = time.perf_counter()
+    history = fit_lnet(net, train, val, fc, on_step)
+    timings["lnet_train_s"] = time.perf_counter() - t0
+    export_onnx(net, "lnet", models_dir / "lnet.onnx")
+    record = {
+        "parameters": parameter_count(net),
+        "samples": len(data),
+        "train": len(train),
+        "val": len(val),
+        "epochs": fc.epochs,
+        "train_s": round(timings["lnet_train_s"], 1),
+        "samples_s": round(timings["lnet_samples_s"], 1),
+        "history": history,
+    }
+    cache.store("lnet", key, models_dir, record)
+    return record
 
 
 def _held_out(

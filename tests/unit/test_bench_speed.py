@@ -23,7 +23,7 @@ def test_render_and_cascade_benches_time_real_work() -> None:
     assert render["pairs"] == 1 and render["cpu"]["median_ms"] > 1.0
     cascade = speed.bench_cascade(1, 32)
     assert cascade["images"] == 2 and cascade["image_size_px"] == [1280, 1024]
-    assert set(cascade["stages_wall"]) == {"pnet", "rnet", "onet"}
+    assert set(cascade["stages_wall"]) == {"pnet", "rnet", "onet", "lnet"}
     assert cascade["wall"]["median_ms"] >= cascade["stages_wall"]["onet"]["median_ms"]
 
 

@@ -177,6 +177,20 @@ def test_bad_thresholds_and_cascade_settings_are_refused(
     assert exit_info.value.code == 2
     assert main(["mtcnn", "detect", image, "--factor", "1.2"]) == 2
     assert "factor" in capsys.readouterr().err
+    assert main(["mtcnn", "detect", image, "--keypoint-passes", "0.5", "3"]) == 2
+    assert "--keypoint-passes" in capsys.readouterr().err
+
+
+def test_detect_with_no_keypoint_passes_prints_o_nets_points(
+    rendered: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    stem = next(k for k, t in _truths(rendered).items() if t["bead_present"])
+    image = str(rendered / f"{stem}_L.png")
+    doc = _run_json(["mtcnn", "detect", image, "--keypoint-passes", "--json"], capsys)
+    grey = cv2.imread(image, cv2.IMREAD_GRAYSCALE)
+    assert grey is not None
+    published = [d.to_dict() for d in Cascade(default_model_dir(), keypoint_passes=()).detect(grey)]
+    assert published and doc["detections"] == published
 
 
 def test_eval_refuses_missing_and_empty_folders_and_unreadable_images(

@@ -156,3 +156,39 @@ def test_keypoint_boxes_change_the_detected_box_but_not_the_measurement(
             assert a.width_mm == pytest.approx(b.width_mm, abs=1e-9)
             assert a.height_mm == pytest.approx(b.height_mm, abs=1e-9)
     assert measured >= 2
+
+
+# ------------------------------------------------------------------------------ L-Net (key-point stage)
+def test_shipped_lnet_follows_its_contract_and_its_tuned_session_the_file() -> None:
+    from station.measure.mtcnn import _session, measurement_cascade
+
+    path = default_model_dir() / "lnet.onnx"
+    plain = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (inp,) = plain.get_inputs()
+    assert inp.name == "image" and inp.shape[1:] == [5, 48, 48] and isinstance(inp.shape[0], str)
+    assert [o.name for o in plain.get_outputs()] == ["landmarks"]
+    batch = np.random.default_rng(3).standard_normal((4, 5, 48, 48)).astype(np.float32)
+    tuned = _session(tune_graph(path.read_bytes()), "lnet", 1)
+    want = plain.run(["landmarks"], {"image": batch})[0]
+    assert np.array_equal(tuned.run(["landmarks"], {"image": batch})[0], want)
+    settings = json.loads((default_model_dir() / "cascade.json").read_text())
+    assert Cascade().keypoint_passes == tuple(settings["keypoint_passes"]) and Cascade().lnet is not None
+    assert measurement_cascade().keypoint_passes == () and measurement_cascade().lnet is None
+
+
+def test_shipped_lnet_brings_the_toes_closer_to_the_truth_than_o_net() -> None:
+    from station.measure.mtcnn import measurement_cascade
+
+    with_lnet, onet_only = Cascade(), measurement_cascade()
+    errors: dict[str, list[float]] = {"lnet": [], "onet": []}
+    for seed in range(20261300, 20261312):
+        pair = render_random_section(seed)
+        if not pair.truth.get("bead_present", True):
+            continue
+        truth = np.asarray(pair.truth["keypoints_left_px"])
+        for name, cascade in (("lnet", with_lnet), ("onet", onet_only)):
+            found = cascade.detect(pair.left)
+            if found and found[0].keypoints_px is not None:
+                errors[name].extend(np.linalg.norm(found[0].keypoints_px[1:] - truth[1:], axis=1).tolist())
+    assert len(errors["lnet"]) >= 24 and len(errors["onet"]) >= 24
+    assert np.median(errors["lnet"]) < 0.75 * np.median(errors["onet"])

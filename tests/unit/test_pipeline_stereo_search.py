@@ -205,8 +205,7 @@ def test_detect_near_runs_rnet_and_onet_on_five_squares_at_the_stripe_without_pn
 
 
 def test_local_part_crops_equal_the_whole_image_crops() -> None:
-    from station.measure.mtcnn import _local_part
-    from station.measure.mtcnn_boxes import crop_patches
+    from station.measure.mtcnn_boxes import crop_patches, local_part
 
     rng = np.random.default_rng(5)
     image = rng.integers(0, 256, (120, 150), dtype=np.uint8)
@@ -217,7 +216,7 @@ def test_local_part_crops_equal_the_whole_image_crops() -> None:
     ]
     for group in groups:
         boxes = np.array(group, float)
-        part, offset, integral = _local_part(image, boxes)
+        part, offset, integral = local_part(image, boxes)
         assert part.shape[0] * part.shape[1] < image.size / 4
         for size in (24, 48):
             whole = crop_patches(image, boxes, size)

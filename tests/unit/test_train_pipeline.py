@@ -69,9 +69,12 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
         lr=0.01,
         threads=1,
         command="test",
+        lnet_per_bead=3,
+        lnet_epochs=1,
+        keypoint_passes=(0.4, 0.2),
     )
     prov = train_cascade(config, fake_render)
-    for name in ("pnet.onnx", "rnet.onnx", "onet.onnx", "cascade.json", "provenance.json"):
+    for name in ("pnet.onnx", "rnet.onnx", "onet.onnx", "lnet.onnx", "cascade.json", "provenance.json"):
         assert (config.out_dir / name).is_file()
     doc = json.loads((config.out_dir / "provenance.json").read_text())
     assert doc["command"] == "test" and doc["seed"] == 3 and doc["landmark_reach"] == 0.0
@@ -80,7 +83,10 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
         assert counts["neg"] > 0 and counts["pos"] > 0 and counts["landmark"] > 0
         assert doc["stages"][stage]["val"] > 0
     assert doc["held_out"] == {}
+    assert doc["stages"]["lnet"]["samples"] == 3 * 8 and doc["stages"]["lnet"]["val"] > 0
+    assert doc["cascade"]["keypoint_passes"] == [0.4, 0.2]
     cascade = Cascade(config.out_dir)
+    assert cascade.lnet is not None and cascade.keypoint_passes == (0.4, 0.2)
     assert cascade.channels == 1
     assert cascade.min_size_px == prov["cascade"]["min_size_px"] >= 12
     # the largest pyramid window kept: twice the widest (squared) bead, a multiple of 50 px
@@ -99,12 +105,18 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
     assert len(list((config.work_dir / "images").glob("*_left.png"))) == 4
     # a rerun with identical settings reuses every trained stage; a changed O-Net retrains only O-Net
     again = train_cascade(config, fake_render)
-    assert all(again["stages"][s].get("reused_from_cache") for s in ("pnet", "rnet", "onet"))
+    assert all(again["stages"][s].get("reused_from_cache") for s in ("pnet", "rnet", "onet", "lnet"))
     config.epochs["onet"] = 2
     third = train_cascade(config, fake_render)
     assert third["stages"]["rnet"].get("reused_from_cache")
     assert not third["stages"]["onet"].get("reused_from_cache")
     assert len(third["stages"]["onet"]["history"]) == 2
+    assert third["stages"]["lnet"].get("reused_from_cache")  # L-Net trains on the truth, not on O-Net
+    # without L-Net the out folder loses its old lnet.onnx: it would run beside stages it was not made with
+    config.lnet_per_bead = 0
+    fourth = train_cascade(config, fake_render)
+    assert "lnet" not in fourth["stages"] and not (config.out_dir / "lnet.onnx").exists()
+    assert Cascade(config.out_dir).lnet is None
 
 
 def test_train_verb_registers_without_importing_torch() -> None:

@@ -1,6 +1,6 @@
 format: glue-station-recording
 format_version: 1
-started_at: '2026-12-13T15:54:58.303+00:00'
+started_at: '2026-12-13T17:57:08.338+00:00'
 run_id: 1
 recipe:
   source: recipes/demo-replay.yaml
@@ -28,13 +28,13 @@ config:
       robot:
         backend: ur
         params:
-          host: 127.0.6.57
+          host: 127.0.6.93
           model: ur5e
           frequency_hz: 500.0
       io_board:
         backend: serial
         params:
-          url: socket://127.0.0.1:39633
+          url: socket://127.0.0.1:34375
           timeout_s: 0.3
           max_attempts: 3
           heartbeat_ms: 100
@@ -42,7 +42,7 @@ config:
       camera:
         backend: net
         params:
-          url: tcp://127.0.0.1:37543
+          url: tcp://127.0.0.1:36987
           timeout_s: 5.0
     robot:
       model: ur5e
@@ -101,14 +101,14 @@ config:
       backend: ur
       class: drivers.ur:URRobot
       params:
-        host: 127.0.6.57
+        host: 127.0.6.93
         model: ur5e
         frequency_hz: 500.0
     io_board:
       backend: serial
       class: drivers.io_board:SerialIOBoard
       params:
-        url: socket://127.0.0.1:39633
+        url: socket://127.0.0.1:34375
         timeout_s: 0.3
         max_attempts: 3
         heartbeat_ms: 100
@@ -117,7 +117,7 @@ config:
       backend: net
       class: drivers.camera.net:NetStereoCamera
       params:
-        url: tcp://127.0.0.1:37543
+        url: tcp://127.0.0.1:36987
         timeout_s: 5.0
 calibration:
   stereo: calibration/stereo.yaml
@@ -133,6 +133,7 @@ versions:
   models:
     dir: /work/main/station/measure/models
     sha256:
+      lnet.onnx: f1e7e401c31eb0dd
       onet.onnx: f31e7cd1a107835a
       pnet.onnx: 85b2c07e68f8dbea
       rnet.onnx: 36552ff77a00cc58
