@@ -130,6 +130,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
         "max_size_px": None,
         "keypoint_box_margin_px": None,
         "keypoint_passes": [],
+        "measurement": {},
     }
     path = model_dir / SETTINGS_FILE
     if path.is_file():
@@ -148,6 +149,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             "max_size_px",
             "keypoint_box_margin_px",
             "keypoint_passes",
+            "measurement",
         )
         settings.update({k: doc[k] for k in keys if k in doc})
     return settings
@@ -630,23 +632,34 @@ class Cascade:
         return self.lnet.refine(image, boxes, points, self.keypoint_passes, integral)
 
 
-# The measurement pipeline's cascade runs without the L-Net passes (measurement_cascade).
-MEASUREMENT_KEYPOINT_PASSES: tuple[float, ...] = ()
+# cascade.json "measurement": what the measurement pipeline's cascade sets differently (measurement_cascade)
+MEASUREMENT_KEYS = ("thresholds", "keypoint_passes", "min_size_px")
 
 
 def measurement_cascade(model_dir: Path | str | None = None, **settings: Any) -> Cascade:
-    """The cascade as the measurement pipeline runs it: one thread, O-Net's key points (no L-Net passes).
-
-    Why: the pipeline locates the toes and the apex from the stripe itself (toes.py), so it needs the
-    cascade's points only as a start. With L-Net's two passes (300 sections, seed 20261213) no ``ours``
-    width or height MAE moved by more than 2 um, while the time per pair went from 19.2-19.7 to 21.8-22.3 ms
-    (the 20 ms target). The paper's chain (``refined``) and the cascade alone do gain from L-Net (width MAE
-    white 0.48 -> 0.33 mm); ``station bench accuracy --keypoint-passes`` shows it. ``settings`` override
+    """The cascade as the measurement pipeline runs it: one thread, and the settings of cascade.json's
+    ``measurement`` object over the detector's (without one: no L-Net passes). ``settings`` override both
     (a cell config's ``measure.params.cascade``).
+
+    Why: the pipeline locates the toes and the apex from the stripe itself (toes.py) and needs the
+    cascade's points only as a start. With L-Net's two passes (300 sections, seed 20261213) no ``ours``
+    width or height MAE moved by more than 2 um, while the time per pair went from 19.2-19.7 to 21.8-22.3
+    ms (the target is 20 ms). The lower R/O-Net thresholds that find more beads with L-Net made ``ours``
+    measure one section fewer on each of two benches, at 0.4-0.7 ms more per pair. The paper's chain
+    (``refined``) and the cascade alone do gain from L-Net (white width MAE 0.48 -> 0.33 mm):
+    ``station bench accuracy --keypoint-passes`` shows it.
     """
-    options: dict[str, Any] = {"intra_op_threads": 1, "keypoint_passes": MEASUREMENT_KEYPOINT_PASSES}
-    options.update(settings)
-    return Cascade(model_dir, **options)
+    folder = Path(model_dir) if model_dir is not None else default_model_dir()
+    overrides = read_settings(folder)["measurement"]
+    if not isinstance(overrides, dict) or not set(overrides) <= set(MEASUREMENT_KEYS):
+        raise StationError(
+            f"{folder / SETTINGS_FILE}: field 'measurement' must be an object with some of "
+            f"{', '.join(MEASUREMENT_KEYS)}, got {overrides!r}",
+            code=ErrorCode.CONFIG,
+            device="mtcnn",
+        )
+    options: dict[str, Any] = {"intra_op_threads": 1, "keypoint_passes": (), **overrides, **settings}
+    return Cascade(folder, **options)
 
 
 def _box_0based(row: np.ndarray) -> tuple[float, float, float, float]:

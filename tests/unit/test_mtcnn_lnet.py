@@ -160,3 +160,22 @@ def test_lnet_net_exports_with_the_landmarks_output_only(tmp_path: Path) -> None
     assert [o.name for o in sess.get_outputs()] == ["landmarks"]
     out = sess.run(["landmarks"], {"image": np.zeros((3, 5, 48, 48), np.float32)})[0]
     assert out.shape == (3, 10)
+
+
+def test_the_measurement_cascade_takes_cascade_jsons_measurement_settings(tmp_path: Path) -> None:
+    from station.measure.mtcnn import measurement_cascade
+
+    folder = _folder_with_lnet(tmp_path, ConstantLNet(0.6, 0.5), [0.5, 0.25])
+    settings = json.loads((folder / "cascade.json").read_text())
+    settings["thresholds"] = [0.6, 0.25, 0.25]
+    settings["measurement"] = {"thresholds": [0.6, 0.4, 0.4]}
+    (folder / "cascade.json").write_text(json.dumps(settings))
+    detector = Cascade(folder)
+    assert detector.thresholds == (0.6, 0.25, 0.25) and detector.keypoint_passes == (0.5, 0.25)
+    measuring = measurement_cascade(folder)
+    assert measuring.thresholds == (0.6, 0.4, 0.4) and measuring.lnet is None  # no passes unless asked
+    assert measurement_cascade(folder, keypoint_passes=(0.5,)).keypoint_passes == (0.5,)
+    settings["measurement"] = {"thresholds": [0.6, 0.4, 0.4], "factor": 0.5}
+    (folder / "cascade.json").write_text(json.dumps(settings))
+    with pytest.raises(StationError, match=r"cascade\.json: field 'measurement'"):
+        measurement_cascade(folder)
