@@ -64,9 +64,10 @@ def _detect(args: argparse.Namespace) -> int:
         emit_json({"detections": detections})
         return 0
     height, width = image.shape[:2]
+    points = f"L-Net passes {list(cascade.keypoint_passes)}" if cascade.lnet is not None else "O-Net points"
     print(
         f"{len(detections)} detection(s) in {args.image} ({width} x {height} px, "
-        f"{cascade.channels}-channel models in {cascade.model_dir})"
+        f"{cascade.channels}-channel models in {cascade.model_dir}; {points})"
     )
     for k, det in enumerate(detections):
         box = ", ".join(f"{v:.1f}" for v in det["box"])

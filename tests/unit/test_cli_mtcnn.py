@@ -104,6 +104,10 @@ def test_detect_without_json_prints_a_readable_summary(
     assert main(["mtcnn", "detect", str(image), "--thresholds", "0.6", "0.7", "0.7"]) == 0
     out = capsys.readouterr().out
     assert "detection(s) in" in out and str(image) in out and "1-channel" in out
+    passes = read_settings(default_model_dir())["keypoint_passes"]
+    assert f"L-Net passes {passes}" in out  # which key points these are
+    assert main(["mtcnn", "detect", str(image), "--keypoint-passes"]) == 0
+    assert "O-Net points" in capsys.readouterr().out
 
 
 def test_three_channel_models_get_the_image_in_rgb_and_find_grace_hopper(
