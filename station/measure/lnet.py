@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 
 from station.errors import ErrorCode, StationError
 from station.measure.mtcnn_boxes import (
@@ -31,10 +32,7 @@ KEYPOINTS = 5
 class KeypointNet:
     """The L-Net session (built once) and its passes over O-Net's key points."""
 
-    def __init__(self, session: object, path: Path, image_channels: int) -> None:
-        import onnxruntime as ort
-
-        assert isinstance(session, ort.InferenceSession)
+    def __init__(self, session: ort.InferenceSession, path: Path, image_channels: int) -> None:
         self.session = session
         inputs = session.get_inputs()
         outputs = [o.name for o in session.get_outputs()]
@@ -45,8 +43,15 @@ class KeypointNet:
                 code=ErrorCode.CONFIG,
                 device="mtcnn",
             )
-        self.size_px = int(inputs[0].shape[2])
-        if int(inputs[0].shape[1]) != KEYPOINTS * image_channels:
+        shape = inputs[0].shape
+        if not (len(shape) == 4 and all(isinstance(d, int) for d in shape[1:]) and shape[2] == shape[3]):
+            raise StationError(
+                f"{path}: L-Net input must be N x C x S x S with fixed C and S, got {shape}",
+                code=ErrorCode.CONFIG,
+                device="mtcnn",
+            )
+        self.size_px = int(shape[2])
+        if int(shape[1]) != KEYPOINTS * image_channels:
             raise StationError(
                 f"{path}: L-Net takes {inputs[0].shape[1]} channels, expected {KEYPOINTS} patches x "
                 f"{image_channels} image channels",
