@@ -75,3 +75,25 @@ def test_the_shipped_cell_configs_load() -> None:
     for path in paths:
         loaded = load_config(path)
         assert loaded.resolve(loaded.config.calibration.stereo).name.endswith(".yaml")
+
+
+def test_an_unknown_cascade_setting_in_measure_params_is_a_config_error_naming_the_field(
+    tmp_path: Path,
+) -> None:
+    import yaml
+
+    from station.bench.synthetic import synthetic_rig
+    from station.calibration.files import StereoCalibration
+    from station.run.measure import build_measurer
+
+    repo = Path(__file__).resolve().parents[2]
+    doc = yaml.safe_load((repo / "configs/sim-cell/cell.yaml").read_text())
+    doc["measure"]["params"] = {"method": "ours", "cascade": {"keypoint_passes": [], "bogus": 1}}
+    path = tmp_path / "cell.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match=r"cell\.yaml: field 'measure\.params\.cascade'.*bogus"):
+        build_measurer(load_config(path), stereo=None)
+    doc["measure"]["params"] = {"method": "ours", "cascade": {"keypoint_passes": [0.5]}}
+    path.write_text(yaml.safe_dump(doc))
+    measure, _ = build_measurer(load_config(path), stereo=StereoCalibration(synthetic_rig()[0], 0.0))
+    assert callable(measure)
