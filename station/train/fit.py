@@ -139,6 +139,17 @@ def evaluate(net: nn.Module, data: SampleSet, batch_size: int = 512) -> dict[str
     }
 
 
+def sgd_with_schedule(
+    net: nn.Module, config: FitConfig
+) -> tuple[torch.optim.SGD, torch.optim.lr_scheduler.MultiStepLR]:
+    """SGD with momentum and weight decay, the learning rate x0.1 at ``config.lr_steps`` of the epochs."""
+    opt = torch.optim.SGD(
+        net.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+    )
+    milestones = sorted({max(1, round(f * config.epochs)) for f in config.lr_steps if f < 1.0})
+    return opt, torch.optim.lr_scheduler.MultiStepLR(opt, milestones=milestones, gamma=0.1)
+
+
 def fit(
     net: nn.Module,
     stage: str,
@@ -156,11 +167,7 @@ def fit(
     rng = np.random.default_rng(config.seed)
     weights = TASK_WEIGHTS[stage]
     net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    opt = torch.optim.SGD(
-        net.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
-    )
-    milestones = sorted({max(1, round(f * config.epochs)) for f in config.lr_steps if f < 1.0})
-    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=milestones, gamma=0.1)
+    opt, sched = sgd_with_schedule(net, config)
     steps_per_epoch = max(1, math.ceil(len(train) / config.batch_size))
     total_steps = steps_per_epoch * config.epochs
     labels_all = torch.from_numpy(train.labels.astype(np.int64))

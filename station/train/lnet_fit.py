@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from station.train.fit import FitConfig
+from station.train.fit import FitConfig, sgd_with_schedule
 from station.train.lnet_samples import KeypointSamples
 
 
@@ -43,11 +43,7 @@ def fit_lnet(
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    opt = torch.optim.SGD(
-        net.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
-    )
-    milestones = sorted({max(1, round(f * config.epochs)) for f in config.lr_steps if f < 1.0})
-    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=milestones, gamma=0.1)
+    opt, sched = sgd_with_schedule(net, config)
     steps_per_epoch = max(1, math.ceil(len(train) / config.batch_size))
     total_steps = steps_per_epoch * config.epochs
     targets = torch.from_numpy(train.targets)
