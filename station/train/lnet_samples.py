@@ -26,6 +26,17 @@ UNIFORM_REACH = 0.32  # uniform offsets up to this share of the patch side per a
 GAUSS_SIGMA = 0.07  # small offsets: this share of the patch side
 
 
+def lnet_sampling() -> dict[str, object]:
+    """The patch recipe's constants, for the training cache key and the provenance."""
+    return {
+        "size_px": LNET_SIZE_PX,
+        "side_share": list(SIDE_SHARE),
+        "box_side_jitter": list(BOX_SIDE_JITTER),
+        "uniform_reach": UNIFORM_REACH,
+        "gauss_sigma": GAUSS_SIGMA,
+    }
+
+
 @dataclass
 class KeypointSamples:
     """Stacked patches N x 5 x S x S (uint8) and targets N x 10 (x of each patch, then y; patch fractions)."""

@@ -34,7 +34,7 @@ from station.train.evaluate import evaluate_cascade
 from station.train.export import export_onnx, snap_pre_pool_prelu
 from station.train.fit import FitConfig, fit, split
 from station.train.lnet_fit import fit_lnet
-from station.train.lnet_samples import keypoint_samples
+from station.train.lnet_samples import keypoint_samples, lnet_sampling
 from station.train.nets import LNet, build, parameter_count
 from station.train.samples import (
     SampleSet,
@@ -456,6 +456,7 @@ def _lnet_stage(
         "lr": config.lr,
         "batch": config.batch_size,
         "val": config.val_fraction,
+        "sampling": lnet_sampling(),  # the patch recipe: a change to it retrains L-Net
     }
     key = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
     record = cache.restore("lnet", key, models_dir)
@@ -490,6 +491,7 @@ def _lnet_stage(
     record = {
         "parameters": parameter_count(net),
         "samples": len(data),
+        "sampling": lnet_sampling(),
         "train": len(train),
         "val": len(val),
         "epochs": fc.epochs,

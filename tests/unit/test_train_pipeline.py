@@ -12,6 +12,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pytest
 
 from station.measure.mtcnn import Cascade
 from station.train.pipeline import TrainConfig, train_cascade
@@ -57,7 +58,9 @@ def fake_render(seed: int) -> _Pair:
     return _Pair(left, right, truth)
 
 
-def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Path) -> None:
+def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     config = TrainConfig(
         out_dir=tmp_path / "models",
         work_dir=tmp_path / "work",
@@ -112,6 +115,13 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(tmp_path: Pa
     assert not third["stages"]["onet"].get("reused_from_cache")
     assert len(third["stages"]["onet"]["history"]) == 2
     assert third["stages"]["lnet"].get("reused_from_cache")  # L-Net trains on the truth, not on O-Net
+    # a change to the patch recipe retrains L-Net (its constants are part of the key)
+    import station.train.lnet_samples as recipe
+
+    monkeypatch.setattr(recipe, "UNIFORM_REACH", 0.4)
+    changed = train_cascade(config, fake_render)
+    assert not changed["stages"]["lnet"].get("reused_from_cache")
+    assert changed["stages"]["lnet"]["sampling"]["uniform_reach"] == 0.4
     # without L-Net the out folder loses its old lnet.onnx: it would run beside stages it was not made with
     config.lnet_per_bead = 0
     fourth = train_cascade(config, fake_render)
