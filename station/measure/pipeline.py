@@ -102,6 +102,9 @@ class PipelineSettings:
     roi_min_along_px: float = 40.0  # at least this much substrate beside the box, each side
     # a side without substrate beside its toe: measured once more with the ROI this much wider each side
     roi_retry_along: float = 0.3
+    # ... and across it by this slope times the along widening: the flank of a bead the box cut short may
+    # rise on beyond the box's side (a 14.3 mm bead's stripe left a 186 x 32 px box's ROI 1 mm before its toe)
+    roi_retry_drift: float = 0.5
     min_score: float = 0.5
     low_contrast_grey: float = 30.0  # median stripe contrast below this: "low_contrast"
     saturated_fraction: float = 0.25  # more stripe points than this saturated: "saturation"
@@ -255,16 +258,24 @@ def _best(dets: Sequence[DetectionLike], min_score: float) -> DetectionLike | No
 
 
 def _roi(
-    box: tuple[float, float, float, float], axis: str, along: float, across: float, min_along_px: float = 0.0
+    box: tuple[float, float, float, float],
+    axis: str,
+    along: float,
+    across: float,
+    min_along_px: float = 0.0,
+    drift: float = 0.0,
 ) -> tuple[float, float, float, float]:
     """The stripe ROI: the detected box widened along the stripe (substrate for the line fit on both sides,
-    at least ``min_along_px``) and a little across it."""
+    at least ``min_along_px``) and across it, by ``across`` of its size plus ``drift`` times the along
+    widening (a stripe rising at that slope beyond the box stays inside)."""
     x1, y1, x2, y2 = (float(v) for v in box)
     w, h = x2 - x1, y2 - y1
     if axis == "columns":
-        mx, my = max(along * w, min_along_px), across * h
+        mx = max(along * w, min_along_px)
+        my = across * h + drift * mx
     else:
-        mx, my = across * w, max(along * h, min_along_px)
+        my = max(along * h, min_along_px)
+        mx = across * w + drift * my
     return x1 - mx, y1 - my, x2 + mx, y2 + my
 
 
@@ -429,16 +440,18 @@ class BeadMeasurer:
             return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, score, clock, 1.0)
 
         # --- ours: the stripe inside the detected regions
-        def profile(along: float) -> tuple[StripeCurve, StripeCurve, StripeCloud, Section | None]:
+        def profile(
+            along: float, drift: float
+        ) -> tuple[StripeCurve, StripeCurve, StripeCloud, Section | None]:
             boxes = (det_l.box_px, det_r.box_px)
-            return self._profile(left, right, boxes, (axis_l, axis_r), kp_paper_mm, along, clock)
+            return self._profile(left, right, boxes, (axis_l, axis_r), kp_paper_mm, (along, drift), clock)
 
-        curve_l, curve_r, cloud, section = profile(cfg.roi_margin_along)
+        curve_l, curve_r, cloud, section = profile(cfg.roi_margin_along, 0.0)
         if section is not None and cfg.roi_retry_along > 0 and _sides_unseen(section):
             # A side without substrate next to its toe: a box short of the bead (one cascade box in ~700 came
             # 57 px short and put a toe 0.9 mm inside) cuts the stripe there. Once, with a wider ROI; kept if
             # it sees more of the substrate.
-            wider = profile(cfg.roi_margin_along + cfg.roi_retry_along)
+            wider = profile(cfg.roi_margin_along + cfg.roi_retry_along, cfg.roi_retry_drift)
             if wider[3] is not None and _sides_unseen(wider[3]) < _sides_unseen(section):
                 curve_l, curve_r, cloud, section = wider
                 flags.append("roi_widened")
@@ -587,16 +600,16 @@ class BeadMeasurer:
         boxes: tuple[tuple[float, float, float, float], tuple[float, float, float, float]],
         axes: tuple[str, str],
         kp_paper_mm: FloatArray | None,
-        along: float,
+        widening: tuple[float, float],
         clock: _Clock,
     ) -> tuple[StripeCurve, StripeCurve, StripeCloud, Section | None]:
-        """Stripe centres in both ROIs (the left and right boxes widened by ``along`` each side), the stereo
-        cloud and the section found in it (None: too few points)."""
+        """Stripe centres in both ROIs (the left and right boxes widened by ``widening`` = (along, drift), see
+        :func:`_roi`), the stereo cloud and the section found in it (None: too few points)."""
         cfg = self.settings
-        (box_l, box_r), (axis_l, axis_r) = boxes, axes
+        (box_l, box_r), (axis_l, axis_r), (along, drift) = boxes, axes, widening
         margins = (along, cfg.roi_margin_across, cfg.roi_min_along_px)
-        curve_l = extract_centres(left, _roi(box_l, axis_l, *margins), axis=axis_l)
-        curve_r = extract_centres(right, _roi(box_r, axis_r, *margins), axis=axis_r)
+        curve_l = extract_centres(left, _roi(box_l, axis_l, *margins, drift), axis=axis_l)
+        curve_r = extract_centres(right, _roi(box_r, axis_r, *margins, drift), axis=axis_r)
         clock.lap("stripe")
         cloud = triangulate_stripes(
             self.rig, curve_l, curve_r, plane_tol_mm=cfg.toes.plane_tol_mm, mono_agree_px=cfg.mono_agree_px

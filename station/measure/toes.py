@@ -73,6 +73,10 @@ class ToeSettings:
     # a point this much lower than the profile on both sides within ghost_reach_mm is a ghost (ghost_points)
     ghost_drop_mm: float = 0.1
     ghost_reach_mm: float = 0.06
+    # a point this much higher than the profile on both sides within ghost_above_reach_mm is a ghost too
+    # (0: off); the crown of dim black glue has real points 0.1 mm above their neighbours
+    ghost_above_drop_mm: float = 0.3
+    ghost_above_reach_mm: float = 0.1
     # a flank's foot (its first point on the substrate) is confirmed only if the flank does not rise again
     # above the band within this distance outward: a short run of low points inside a flank is a reflection
     foot_confirm_mm: float = 0.25
@@ -87,6 +91,9 @@ class ToeSettings:
     apex_top_fraction: float = 0.15
     apex_reach_mm: float = 0.5
     apex_clip_sigmas: float = 3.0
+    # the seed's bead zone grows over stripe next to it that stands above the substrate line (passes; 0 off)
+    zone_growth_passes: int = 3
+    zone_growth_margin_mm: float = 0.15  # ... and this much beyond it
 
 
 @dataclass
@@ -303,7 +310,9 @@ def _flank_toe(
     return toe
 
 
-def ghost_points(s: FloatArray, h: FloatArray, *, reach_mm: float, drop_mm: float) -> NDArray[np.bool_]:
+def ghost_points(
+    s: FloatArray, h: FloatArray, *, reach_mm: float, drop_mm: float, above: bool = False
+) -> NDArray[np.bool_]:
     """Points far under the profile on both sides: reflections of the stripe, not the surface.
 
     The section of a bead is a single-valued curve over s (the laser meets the surface once at each place
@@ -312,7 +321,13 @@ def ghost_points(s: FloatArray, h: FloatArray, *, reach_mm: float, drop_mm: floa
     it, and where the reflection triangulates into the laser plane it sits under the bead's top, near the
     substrate height, and became the foot of a flank (a toe 1.5 mm inside the bead in 2 of 4 re-renders of
     a bead). A toe has higher points on its inner side only, so it is never one. ``s`` is sorted.
+
+    ``above``: points far *over* the profile on both sides instead. Glossy white glue threw groups of 2-4
+    points up to 2.6 mm above its flank, the top one above the crown, where the apex's running median took
+    it (a 5.1 mm bead measured 3.7 mm high). Only a peak sharper than any bead's crown has that shape.
     """
+    if above:
+        return ghost_points(s, -np.asarray(h), reach_mm=reach_mm, drop_mm=drop_mm)
     n = len(s)
     if n < 3:
         return np.zeros(n, dtype=bool)
@@ -387,6 +402,57 @@ def substrate_end_toe(
         if estimates:
             return float(np.mean(estimates))
     return s_sub + inward * steps * spacing
+
+
+def _substrate(
+    s: FloatArray, r: FloatArray, outside: NDArray[np.bool_], seeded: bool, cfg: ToeSettings
+) -> tuple[FloatArray, FloatArray, float]:
+    """The substrate line fitted to the points near it among ``outside`` (all points near it, unseeded):
+    its coefficients, every point's height above it (mm) and the substrate's noise (robust sigma, mm)."""
+    noise = cfg.noise_floor_mm
+    coef = _polyfit(s[outside], r[outside], cfg.substrate_degree)
+    prev_near: NDArray[np.bool_] | None = None
+    height: FloatArray | None = None
+    for _ in range(4):
+        res = r - np.polyval(coef, s)
+        res_out = res[outside]
+        noise = max(1.4826 * median_f64(np.abs(res_out - median_f64(res_out))), cfg.noise_floor_mm)
+        near = np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm)
+        if seeded:
+            near &= outside
+        else:
+            outside = near
+        if prev_near is not None and bool((near == prev_near).all()):
+            # the same points as the fit in hand came from: every further pass would repeat this one (the
+            # same line, residuals and noise), so the loop has its answer
+            height = res
+            break
+        if np.count_nonzero(near) < 4:
+            break
+        coef = _polyfit(s[near], r[near], cfg.substrate_degree)
+        prev_near = near
+    if height is None:
+        height = r - np.polyval(coef, s)
+    return coef, height, noise
+
+
+def _grown_zone(
+    s: FloatArray, height: FloatArray, zone: tuple[float, float], floor_mm: float, margin_mm: float
+) -> tuple[float, float]:
+    """The bead zone widened on each side over the stripe next to it that stands above ``floor_mm``
+    (a 5-point running mean of the height), plus ``margin_mm``; a side with nothing above stays."""
+    smooth = np.convolve(height, np.ones(5) / 5.0, mode="same") if len(height) >= 5 else height
+    lo, hi = zone
+    left = np.nonzero(s < lo)[0][::-1]  # outward from the zone, s is sorted
+    right = np.nonzero(s > hi)[0]
+    edges = []
+    for idx, side in ((left, -1.0), (right, 1.0)):
+        low = np.nonzero(smooth[idx] <= floor_mm)[0]
+        n_up = int(low[0]) if low.size else idx.size
+        edges.append(float(s[idx[n_up - 1]]) + side * margin_mm if n_up > 0 else None)
+    new_lo = lo if edges[0] is None else min(lo, edges[0])
+    new_hi = hi if edges[1] is None else max(hi, edges[1])
+    return new_lo, new_hi
 
 
 def analyse_section(
@@ -465,30 +531,22 @@ def analyse_section(
             coef = _polyfit(s[outside], r[outside], cfg.substrate_degree)
             res = r - np.polyval(coef, s)
             outside = res <= np.percentile(res[outside], 60.0)
-    noise = cfg.noise_floor_mm
-    coef = _polyfit(s[outside], r[outside], cfg.substrate_degree)
-    prev_near: NDArray[np.bool_] | None = None
-    height: FloatArray | None = None
-    for _ in range(4):
-        res = r - np.polyval(coef, s)
-        res_out = res[outside]
-        noise = max(1.4826 * median_f64(np.abs(res_out - median_f64(res_out))), cfg.noise_floor_mm)
-        near = np.abs(res) <= max(3.0 * noise, 2 * cfg.noise_floor_mm)
-        if seeded:
-            near &= outside
-        else:
-            outside = near
-        if prev_near is not None and bool((near == prev_near).all()):
-            # the same points as the fit in hand came from: every further pass would repeat this one (the
-            # same line, residuals and noise), so the loop has its answer
-            height = res
-            break
-        if np.count_nonzero(near) < 4:
-            break
-        coef = _polyfit(s[near], r[near], cfg.substrate_degree)
-        prev_near = near
-    if height is None:
-        height = r - np.polyval(coef, s)
+    coef, height, noise = _substrate(s, r, outside, seeded, cfg)
+    if seeded and cfg.zone_growth_passes > 0:
+        # The seed's zone may end on a long shallow flank (O-Net reads an asymmetric bead as a symmetric one
+        # and puts its toe a quarter of the bead inside): its lower part then counts as substrate and tilts
+        # the line, and the toe lands on the flank (a 14.3 mm bead measured 12.0 mm). The zone grows over
+        # the stripe that still stands up from the line, and the line is fitted again without it.
+        zone = (s_left - margin, s_right + margin)
+        for _ in range(cfg.zone_growth_passes):
+            grown = _grown_zone(s, height, zone, 2.0 * noise, cfg.zone_growth_margin_mm)
+            if grown == zone:
+                break
+            wider = (s < grown[0]) | (s > grown[1])
+            if np.count_nonzero(wider) < 4:
+                break
+            zone, outside = grown, wider
+            coef, height, noise = _substrate(s, r, outside, seeded, cfg)
     # Nothing real lies under the substrate: points well below it are corner artefacts or mismatches
     # (expected near every toe, so they are dropped without a flag).
     above_floor = height >= -max(5.0 * noise, 0.03)
@@ -497,9 +555,11 @@ def analyse_section(
         s, r, pts, height = s[above_floor], r[above_floor], pts[above_floor], height[above_floor]
         cam, end_s = cam[above_floor], end_s[above_floor]
     if cfg.ghost_drop_mm > 0:
-        real = ~ghost_points(
-            s, height, reach_mm=cfg.ghost_reach_mm, drop_mm=max(cfg.ghost_drop_mm, 10.0 * noise)
-        )
+        drop = max(cfg.ghost_drop_mm, 10.0 * noise)
+        real = ~ghost_points(s, height, reach_mm=cfg.ghost_reach_mm, drop_mm=drop)
+        if cfg.ghost_above_reach_mm > 0:
+            up = max(cfg.ghost_above_drop_mm, drop)
+            real &= ~ghost_points(s, height, reach_mm=cfg.ghost_above_reach_mm, drop_mm=up, above=True)
         if np.sum(real) >= cfg.min_points and not np.all(real):
             s, r, pts, height, cam = s[real], r[real], pts[real], height[real], cam[real]
             end_s = end_s[real]

@@ -352,11 +352,63 @@ def test_a_fallback_on_disagreeing_detections_is_not_measured() -> None:
         assert res.detected and abs(res.width_mm - pair.truth["width_mm"]) < 0.1
 
 
+def test_the_wider_roi_follows_a_flank_that_leaves_the_box_through_its_side() -> None:
+    """A rendered failure (bench seed 20261214, section 108): O-Net read the 14.3 mm white bead's long left
+    flank as a symmetric bead's and put both images' left toes 3 mm inside. Beyond the box the flank goes on
+    rising in the image, so a retry that only widens the ROI along the stripe still loses the stripe through
+    the box's side, 1 mm short of the toe (13.4 mm). With the retry's across margin (``roi_retry_drift``) the
+    stripe reaches the substrate. The detections are the shipped cascade's of 13 December, replayed."""
+    from simulators.optics import SectionConfig, render_random_section
+    from station.measure.mtcnn import Detection
+
+    left = Detection(
+        (688.37, 499.7, 861.62, 527.55),
+        0.9999,
+        np.array([[777.33, 523.55], [692.37, 504.59], [857.61, 503.98], [692.37, 504.43], [857.62, 503.7]]),
+        (680.87, 495.99, 866.85, 528.34),
+    )
+    right = Detection(
+        (718.72, 511.36, 881.68, 538.64),
+        0.9997,
+        np.array([[801.14, 515.36], [722.72, 532.86], [877.68, 534.46], [722.72, 533.02], [877.68, 534.64]]),
+        (706.05, 512.83, 884.71, 541.12),
+    )
+
+    class Replayed:
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def detect(self, image: np.ndarray) -> list[Detection]:
+            self.calls += 1
+            return [left if self.calls == 1 else right]
+
+    pair = render_random_section(1401657360, glue="white", bead_present=True, config=SectionConfig())
+    truth_mm = pair.truth["width_mm"]
+    along_only = BeadMeasurer(pair.stereo, Replayed(), PipelineSettings(roi_retry_drift=0.0)).measure(
+        pair.left, pair.right
+    )
+    assert "left_substrate_not_visible" in along_only.flags or along_only.width_mm is None
+    res = BeadMeasurer(pair.stereo, Replayed()).measure(pair.left, pair.right)
+    assert "roi_widened" in res.flags and "left_substrate_not_visible" not in res.flags
+    assert res.detected and abs(res.width_mm - truth_mm) < 0.15
+
+
+def test_roi_across_margin_grows_with_the_drift_over_the_along_widening() -> None:
+    from station.measure.pipeline import _roi
+
+    box = (100.0, 200.0, 300.0, 240.0)  # 200 x 40 px
+    assert _roi(box, "columns", 0.3, 0.15) == pytest.approx((40.0, 194.0, 360.0, 246.0))
+    # 60 px along each side at slope 0.5: 30 px more across each side
+    assert _roi(box, "columns", 0.3, 0.15, 0.0, 0.5) == pytest.approx((40.0, 164.0, 360.0, 276.0))
+    assert _roi(box, "rows", 0.3, 0.15, 0.0, 0.5) == pytest.approx((100.0 - 30.0 - 6.0, 188.0, 336.0, 252.0))
+
+
 def test_a_side_without_substrate_is_measured_again_with_a_wider_roi() -> None:
     """A rendered failure (the bench's white repeat bead, render seed 4096829735, trial 2): both cascade boxes
     end short of the 12.9 mm bead's right toe (the right image's by 57 px), so the stripe ROI cuts the
-    substrate there and the toe landed 0.9 mm inside. Measured once more with a wider ROI it is found. The
-    detections are the shipped cascade's of 13 December, replayed."""
+    substrate there and the toe landed 0.9 mm inside (0.3 mm since the seed zone grows over the flank,
+    ``ToeSettings.zone_growth_passes``). Measured once more with a wider ROI it is found. The detections are
+    the shipped cascade's of 13 December, replayed."""
     from simulators.optics import SectionConfig, random_section_scene, render_pair_at
     from station.measure.mtcnn import Detection
 
@@ -404,7 +456,7 @@ def test_a_side_without_substrate_is_measured_again_with_a_wider_roi() -> None:
     once = BeadMeasurer(pair.stereo, Replayed(), PipelineSettings(roi_retry_along=0.0)).measure(
         pair.left, pair.right
     )
-    assert "right_substrate_not_visible" in once.flags and truth_mm - once.width_mm > 0.5
+    assert "right_substrate_not_visible" in once.flags and truth_mm - once.width_mm > 0.25
     res = BeadMeasurer(pair.stereo, Replayed()).measure(pair.left, pair.right)
     assert "roi_widened" in res.flags and "right_substrate_not_visible" not in res.flags
     assert res.detected and abs(res.width_mm - truth_mm) < 0.2

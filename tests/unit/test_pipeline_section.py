@@ -269,6 +269,53 @@ def test_ghost_points_need_higher_points_on_both_sides() -> None:
     assert ghosts.tolist() == [False, False, True, False, False, False]
 
 
+def test_ghost_points_above_need_lower_points_on_both_sides() -> None:
+    s = np.array([0.0, 0.02, 0.04, 0.06, 0.08, 0.10])
+    h = np.array([0.0, 0.0, 0.5, 0.0, 0.5, 0.5])  # a spike at 0.04; a steep flank's top at 0.08
+    ghosts = ghost_points(s, h, reach_mm=0.05, drop_mm=0.1, above=True)
+    assert ghosts.tolist() == [False, False, True, False, False, False]
+
+
+def test_a_reflection_over_the_flank_higher_than_the_crown_is_not_the_apex() -> None:
+    """Glossy white glue threw groups of a few points far above its flank (a rendered 5.1 mm bead), the top
+    group higher than the crown: the apex's running median took it and the height read 1.4 mm low."""
+    x, z = profile(width=6.0, height=1.5)
+    steps = [(-2.2, 0.9), (-2.0, 1.3), (-1.8, 1.75)]  # groups of 4 points 0.6-1.2 mm over the flank
+    gx = np.concatenate([np.linspace(x0, x0 + 0.04, 4) for x0, _ in steps])
+    gz = np.concatenate([np.full(4, h0) for _, h0 in steps])
+    cloud = to_cam(np.concatenate([x, gx]), np.concatenate([z, gz]))
+    sec = analyse_section(cloud, initial_keypoints_mm=truth_keypoints(), settings=SHARP)
+    assert sec is not None
+    assert bead_height_mm(sec.keypoints_mm) == pytest.approx(1.5, abs=0.01)
+    kept = analyse_section(
+        cloud,
+        initial_keypoints_mm=truth_keypoints(),
+        settings=ToeSettings(blur_mm=0.01, ghost_above_reach_mm=0.0),
+    )
+    assert kept is not None
+    assert abs(bead_height_mm(kept.keypoints_mm) - 1.5) > 0.1
+
+
+def test_a_seed_zone_ending_on_a_long_shallow_flank_grows_to_its_toe() -> None:
+    """O-Net reads an asymmetric bead (a long shallow left flank, a steep right one) as a symmetric one and
+    puts D well inside; with 1 mm of substrate beyond the toe the flank's foot then tilted the substrate
+    line and the toe landed on the flank."""
+    x = np.arange(-8.0, 8.0, 0.02)
+    z = np.where((x >= -7) & (x < 0), 1.5 * (1 - (x / 7) ** 2), 0.0)
+    z = np.where((x >= 0) & (x < 3), 1.5 * (1 - (x / 3) ** 2), z)
+    z = z + np.random.default_rng(1).normal(0.0, 0.01, z.shape)
+    seed = to_cam(np.array([0.0, -3.5, 3.0, -3.5, 3.0]), np.array([1.5, 0, 0, 0, 0]))
+    grown = analyse_section(to_cam(x, z), initial_keypoints_mm=seed, settings=SHARP)
+    assert grown is not None
+    assert bead_width_mm(grown.keypoints_mm) == pytest.approx(10.0, abs=0.06)
+    assert bead_height_mm(grown.keypoints_mm) == pytest.approx(1.5, abs=0.01)
+    fixed = analyse_section(
+        to_cam(x, z), initial_keypoints_mm=seed, settings=ToeSettings(blur_mm=0.01, zone_growth_passes=0)
+    )
+    assert fixed is not None
+    assert bead_width_mm(fixed.keypoints_mm) < 10.0 - 1.0
+
+
 def test_a_short_hole_in_a_shallow_flank_is_no_gap() -> None:
     x, z = profile()
     # a sampling hole of 0.15 mm in the left flank, from 19 % down to 10 % of the height: not on the substrate
@@ -384,8 +431,12 @@ def test_a_cluster_of_reflections_above_the_substrate_is_not_the_bead() -> None:
     assert sec is not None and "degenerate_section" not in sec.flags
     assert bead_width_mm(sec.keypoints_mm) == pytest.approx(6.0, abs=0.03)
     assert bead_height_mm(sec.keypoints_mm) == pytest.approx(1.5, abs=0.01)
+    # without the apex zone's running median (and without the rule that drops points high over the
+    # profile on both sides, which takes this cluster too)
     short = analyse_section(
-        cloud, initial_keypoints_mm=truth_keypoints(), settings=ToeSettings(blur_mm=0.01, apex_zone_mm=0.0)
+        cloud,
+        initial_keypoints_mm=truth_keypoints(),
+        settings=ToeSettings(blur_mm=0.01, apex_zone_mm=0.0, ghost_above_reach_mm=0.0),
     )
     assert (
         short is None
