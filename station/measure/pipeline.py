@@ -105,7 +105,10 @@ class PipelineSettings:
     # ... and across it by this slope times the along widening: the flank of a bead the box cut short may
     # rise on beyond the box's side (a 14.3 mm bead's stripe left a 186 x 32 px box's ROI 1 mm before its toe)
     roi_retry_drift: float = 0.5
-    min_score: float = 0.5
+    # a detection scoring less is not used; at the measurement cascade's O-Net threshold (0.4) or under it,
+    # since the cascade has decided. At 0.5 a 2.8 mm blue bead found at 0.44 in the left image was measured
+    # one-sided and rejected; 0 of 200 bead-free pairs were measured at 0.4 (two images had a detection)
+    min_score: float = 0.4
     low_contrast_grey: float = 30.0  # median stripe contrast below this: "low_contrast"
     saturated_fraction: float = 0.25  # more stripe points than this saturated: "saturation"
     disagreement_px: float = 4.0  # median epipolar distance of the raw cascade pairs above this
