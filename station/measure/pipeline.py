@@ -282,9 +282,11 @@ def _roi(
     return x1 - mx, y1 - my, x2 + mx, y2 + my
 
 
-def _sides_unseen(section: Section) -> int:
-    """How many of the section's two sides show no substrate beside their toe."""
-    return sum(f.endswith("_substrate_not_visible") for f in section.flags)
+def _roi_trouble(section: Section) -> int:
+    """What a wider ROI may cure: each side without substrate beside its toe (1), no bead in the profile (3:
+    a section with a bead is better whatever its sides show)."""
+    unseen = sum(f.endswith("_substrate_not_visible") for f in section.flags)
+    return unseen + (3 if "no_bead_in_profile" in section.flags else 0)
 
 
 def _orientation(kp: FloatArray | None, box: tuple[float, float, float, float]) -> str:
@@ -450,12 +452,13 @@ class BeadMeasurer:
             return self._profile(left, right, boxes, (axis_l, axis_r), kp_paper_mm, (along, drift), clock)
 
         curve_l, curve_r, cloud, section = profile(cfg.roi_margin_along, 0.0)
-        if section is not None and cfg.roi_retry_along > 0 and _sides_unseen(section):
+        if section is not None and cfg.roi_retry_along > 0 and _roi_trouble(section):
             # A side without substrate next to its toe: a box short of the bead (one cascade box in ~700 came
-            # 57 px short and put a toe 0.9 mm inside) cuts the stripe there. Once, with a wider ROI; kept if
-            # it sees more of the substrate.
+            # 57 px short and put a toe 0.9 mm inside) cuts the stripe there; or no bead in the profile,
+            # where a box framing a crown only (O-Net's box 8 px too low on a 10.5 mm bead) held nothing
+            # but the crown's flat stripe. Once, with a wider ROI; kept if it sees more.
             wider = profile(cfg.roi_margin_along + cfg.roi_retry_along, cfg.roi_retry_drift)
-            if wider[3] is not None and _sides_unseen(wider[3]) < _sides_unseen(section):
+            if wider[3] is not None and _roi_trouble(wider[3]) < _roi_trouble(section):
                 curve_l, curve_r, cloud, section = wider
                 flags.append("roi_widened")
         # each a median or mean over the centres: taken once, for the flags and the quality

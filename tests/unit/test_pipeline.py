@@ -393,6 +393,46 @@ def test_the_wider_roi_follows_a_flank_that_leaves_the_box_through_its_side() ->
     assert res.detected and abs(res.width_mm - truth_mm) < 0.15
 
 
+def test_no_bead_in_the_profile_of_a_box_framing_only_the_crown_is_measured_again_wider() -> None:
+    """A rendered failure (bench seed 20261213, section 324331284): O-Net's left box on a 10.5 mm white bead
+    ends above its toes and just under its crown, so the left ROI holds the crown's flat stripe only and the
+    section read "no bead". A wider ROI finds the bead. The detections are the shipped cascade's of 13
+    December, replayed."""
+    from simulators.optics import SectionConfig, render_random_section
+    from station.measure.mtcnn import Detection
+
+    left = Detection(
+        (395.92, 475.97, 533.31, 495.91),
+        1.0,
+        np.array([[466.8, 491.91], [399.92, 480.48], [529.31, 480.13], [399.92, 480.37], [529.31, 479.97]]),
+        (389.21, 475.54, 534.13, 492.61),
+    )
+    right = Detection(
+        (392.17, 544.57, 565.59, 575.64),
+        1.0,
+        np.array([[481.48, 548.57], [396.17, 570.65], [561.59, 571.4], [396.17, 570.88], [561.59, 571.64]]),
+        (386.65, 548.55, 567.44, 576.3),
+    )
+
+    class Replayed:
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def detect(self, image: np.ndarray) -> list[Detection]:
+            self.calls += 1
+            return [left if self.calls == 1 else right]
+
+    pair = render_random_section(324331284, glue="white", bead_present=True, config=SectionConfig())
+    once = BeadMeasurer(pair.stereo, Replayed(), PipelineSettings(roi_retry_along=0.0)).measure(
+        pair.left, pair.right
+    )
+    assert not once.detected and "no_bead_in_profile" in once.flags
+    res = BeadMeasurer(pair.stereo, Replayed()).measure(pair.left, pair.right)
+    assert res.detected and "roi_widened" in res.flags
+    assert abs(res.width_mm - pair.truth["width_mm"]) < 0.2
+    assert abs(res.height_mm - pair.truth["height_mm"]) < 0.1
+
+
 def test_roi_across_margin_grows_with_the_drift_over_the_along_widening() -> None:
     from station.measure.pipeline import _roi
 
