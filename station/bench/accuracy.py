@@ -53,6 +53,8 @@ class _Sample:
     results: dict[str, SectionResult] = field(default_factory=dict)
     times_ms: dict[str, float] = field(default_factory=dict)  # CPU time of the measuring thread
     wall_ms: dict[str, float] = field(default_factory=dict)
+    section: int = -1  # its index in the bench (``pair_seed(seed, section)`` renders it)
+    render_seed: int = -1
 
 
 def machine_info() -> dict[str, Any]:
@@ -299,7 +301,7 @@ def run_accuracy(
             skipped += 1
             continue
         calib = estimated if estimated is not None else pair.stereo
-        sample = _Sample(glue, pair.truth)
+        sample = _Sample(glue, pair.truth, section=i, render_seed=pair_seed(seed, i))
         meas = measurers_for(calib)
         detector.new_pair()
         _prime(detector, pair)
@@ -374,7 +376,37 @@ def run_accuracy(
         "paper": {k: list(v) for k, v in PAPER.items()},
         "rows": rows,
         "repeat_beads": sorted(repeat_beads, key=_spread_key, reverse=True),
+        "missed_sections": missed_sections(samples, methods),
     }
+
+
+def missed_sections(samples: Sequence[_Sample], methods: Sequence[str]) -> dict[str, list[dict[str, Any]]]:
+    """Per method, every section it did not measure: index, render seed, truth, flags and what a
+    low-confidence section would have read (``detections["rejected"]``).
+
+    Why: a miss is a false "no bead" in the cell. Each miss can be re-rendered from its seed
+    (``render_random_section(render_seed, glue=glue, bead_present=True)``) and traced to its cause."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for m in methods:
+        rows = []
+        for smp in samples:
+            res = smp.results.get(m)
+            if res is None or (res.detected and res.width_mm is not None and res.height_mm is not None):
+                continue
+            rejected = res.detections.get("rejected") if isinstance(res.detections, dict) else None
+            rows.append(
+                {
+                    "section": smp.section,
+                    "render_seed": smp.render_seed,
+                    "glue": smp.glue,
+                    "truth_width_mm": float(smp.truth["width_mm"]),
+                    "truth_height_mm": float(smp.truth["height_mm"]),
+                    "flags": list(res.flags),
+                    "rejected": None if rejected is None else {k: float(v) for k, v in rejected.items()},
+                }
+            )
+        out[m] = rows
+    return out
 
 
 def _repeat_bead(
@@ -521,7 +553,30 @@ def format_table(doc: dict[str, Any]) -> str:
         f"{p['mre_pct'][0]}-{p['mre_pct'][1]} | - | {p['mt_ms'][0]:.0f}-{p['mt_ms'][1]:.0f} | - | - | - |"
     )
     lines.extend(_widest_spread(doc.get("repeat_beads") or []))
+    lines.extend(_missed_lines(doc.get("missed_sections") or {}))
     return "\n".join(lines)
+
+
+def _missed_lines(missed: dict[str, list[dict[str, Any]]], shown: int = 10) -> list[str]:
+    """The sections ``ours`` did not measure, with their render seeds and flags."""
+    rows = missed.get("ours") or []
+    if not rows:
+        return []
+    out = ["", f"not measured by `ours` ({len(rows)}; section, render seed, truth, flags):"]
+    for r in rows[:shown]:
+        rej = r.get("rejected")
+        out.append(
+            f"  {r['glue']} section {r['section']} seed {r['render_seed']}: "
+            f"truth {r['truth_width_mm']:.2f} x {r['truth_height_mm']:.2f} mm; {', '.join(r['flags']) or '-'}"
+            + (
+                ""
+                if not rej
+                else f"; would read {rej['width_mm']:.2f} mm at confidence {rej['confidence']:.3f}"
+            )
+        )
+    if len(rows) > shown:
+        out.append(f"  ... and {len(rows) - shown} more (JSON: missed_sections)")
+    return out
 
 
 def _widest_spread(beads: Sequence[dict[str, Any]], per_glue: int = 3) -> list[str]:

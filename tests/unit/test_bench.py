@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from station.bench.accuracy import PAPER, _Sample, format_table, run_accuracy, tabulate
+from station.bench.accuracy import PAPER, _Sample, format_table, missed_sections, run_accuracy, tabulate
 from station.cli import main
 from station.errors import ConfigError
 from station.measure.pipeline import SectionResult
@@ -46,6 +46,26 @@ def test_tabulate_computes_mae_mre_mt_and_grr() -> None:
     assert rows[("all", "width")]["n"] == 3
 
 
+def test_missed_sections_name_each_miss_with_its_seed_flags_and_rejected_values() -> None:
+    found = sample("white", 5.1, 2.0, 5.0, 2.1, 10.0)
+    lost = _Sample("blue", {"width_mm": 4.0, "height_mm": 1.0}, section=7, render_seed=1234)
+    lost.results["ours"] = SectionResult(
+        detected=False,
+        method="ours",
+        flags=["low_confidence", "one_side_detected"],
+        detections={"rejected": {"width_mm": 4.2, "height_mm": 1.1, "confidence": 0.03}},
+    )
+    lost.results["cascade"] = SectionResult(detected=True, method="cascade", width_mm=4.1, height_mm=1.0)
+    found.results["cascade"] = SectionResult(detected=False, method="cascade", flags=["no_detection_left"])
+    missed = missed_sections([found, lost], ["ours", "cascade"])
+    (ours,) = missed["ours"]
+    assert (ours["section"], ours["render_seed"], ours["glue"]) == (7, 1234, "blue")
+    assert ours["flags"] == ["low_confidence", "one_side_detected"]
+    assert ours["rejected"] == {"width_mm": 4.2, "height_mm": 1.1, "confidence": 0.03}
+    assert [m["flags"] for m in missed["cascade"]] == [["no_detection_left"]]
+    assert missed["cascade"][0]["rejected"] is None
+
+
 def test_tiny_bench_run_renders_measures_and_formats() -> None:
     doc = run_accuracy(2, 5, glues=("white",), methods=("ours", "cascade"), repeats=2, repeat_sections=1)
     assert doc["n_measured_sections"] + doc["n_skipped_no_complete_section"] == 2
@@ -56,6 +76,9 @@ def test_tiny_bench_run_renders_measures_and_formats() -> None:
     json.dumps(doc)
     text = format_table(doc)
     assert "| paper |" in text and "| white | ours | width |" in text
+    assert set(doc["missed_sections"]) == {"ours", "cascade"}
+    for m in doc["missed_sections"]["ours"]:
+        assert f"section {m['section']} seed {m['render_seed']}" in text
     # the repeatability study's bead is recorded with what re-creates it, and its spread is the table's
     (bead,) = doc["repeat_beads"]
     ours = bead["methods"]["ours"]
