@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -10,6 +11,19 @@ import pytest
 from station.bench.synthetic import PerturbedTruthDetector, render_synthetic
 from station.errors import InputError
 from station.measure.pipeline import BeadMeasurer, PipelineSettings, measure_pair
+
+
+class ReplayedPair:
+    """A detector replaying one rendered pair's detections (recorded from the shipped cascade): the left
+    image's first, then the right image's (the pipeline detects left, then right)."""
+
+    def __init__(self, left: Any, right: Any) -> None:
+        self.left, self.right, self.calls = left, right, 0
+
+    def detect(self, image: np.ndarray) -> list[Any]:
+        self.calls += 1
+        return [self.left if self.calls == 1 else self.right]
+
 
 REQUIRED_KEYS = {
     "detected",
@@ -374,21 +388,13 @@ def test_the_wider_roi_follows_a_flank_that_leaves_the_box_through_its_side() ->
         (706.05, 512.83, 884.71, 541.12),
     )
 
-    class Replayed:
-        def __init__(self) -> None:
-            self.calls = 0
-
-        def detect(self, image: np.ndarray) -> list[Detection]:
-            self.calls += 1
-            return [left if self.calls == 1 else right]
-
     pair = render_random_section(1401657360, glue="white", bead_present=True, config=SectionConfig())
     truth_mm = pair.truth["width_mm"]
-    along_only = BeadMeasurer(pair.stereo, Replayed(), PipelineSettings(roi_retry_drift=0.0)).measure(
-        pair.left, pair.right
-    )
+    along_only = BeadMeasurer(
+        pair.stereo, ReplayedPair(left, right), PipelineSettings(roi_retry_drift=0.0)
+    ).measure(pair.left, pair.right)
     assert "left_substrate_not_visible" in along_only.flags or along_only.width_mm is None
-    res = BeadMeasurer(pair.stereo, Replayed()).measure(pair.left, pair.right)
+    res = BeadMeasurer(pair.stereo, ReplayedPair(left, right)).measure(pair.left, pair.right)
     assert "roi_widened" in res.flags and "left_substrate_not_visible" not in res.flags
     assert res.detected and abs(res.width_mm - truth_mm) < 0.15
 
@@ -414,20 +420,12 @@ def test_no_bead_in_the_profile_of_a_box_framing_only_the_crown_is_measured_agai
         (386.65, 548.55, 567.44, 576.3),
     )
 
-    class Replayed:
-        def __init__(self) -> None:
-            self.calls = 0
-
-        def detect(self, image: np.ndarray) -> list[Detection]:
-            self.calls += 1
-            return [left if self.calls == 1 else right]
-
     pair = render_random_section(324331284, glue="white", bead_present=True, config=SectionConfig())
-    once = BeadMeasurer(pair.stereo, Replayed(), PipelineSettings(roi_retry_along=0.0)).measure(
-        pair.left, pair.right
-    )
+    once = BeadMeasurer(
+        pair.stereo, ReplayedPair(left, right), PipelineSettings(roi_retry_along=0.0)
+    ).measure(pair.left, pair.right)
     assert not once.detected and "no_bead_in_profile" in once.flags
-    res = BeadMeasurer(pair.stereo, Replayed()).measure(pair.left, pair.right)
+    res = BeadMeasurer(pair.stereo, ReplayedPair(left, right)).measure(pair.left, pair.right)
     assert res.detected and "roi_widened" in res.flags
     assert abs(res.width_mm - pair.truth["width_mm"]) < 0.2
     assert abs(res.height_mm - pair.truth["height_mm"]) < 0.1
@@ -481,23 +479,15 @@ def test_a_side_without_substrate_is_measured_again_with_a_wider_roi() -> None:
         (349.3752727508545, 455.65807342529297, 522.0992584228516, 486.61817169189453),
     )
 
-    class Replayed:
-        def __init__(self) -> None:
-            self.calls = 0
-
-        def detect(self, image: np.ndarray) -> list[Detection]:
-            self.calls += 1
-            return [left if self.calls == 1 else right]
-
     cfg = SectionConfig()
     world, cam2base, rig, _, _ = random_section_scene(4096829735, glue="white", bead_present=True, config=cfg)
     pair = render_pair_at(world, cam2base, rig, np.random.default_rng([4096829735, 2]), effects=cfg.effects)
     truth_mm = pair.truth["width_mm"]
-    once = BeadMeasurer(pair.stereo, Replayed(), PipelineSettings(roi_retry_along=0.0)).measure(
-        pair.left, pair.right
-    )
+    once = BeadMeasurer(
+        pair.stereo, ReplayedPair(left, right), PipelineSettings(roi_retry_along=0.0)
+    ).measure(pair.left, pair.right)
     assert "right_substrate_not_visible" in once.flags and truth_mm - once.width_mm > 0.25
-    res = BeadMeasurer(pair.stereo, Replayed()).measure(pair.left, pair.right)
+    res = BeadMeasurer(pair.stereo, ReplayedPair(left, right)).measure(pair.left, pair.right)
     assert "roi_widened" in res.flags and "right_substrate_not_visible" not in res.flags
     assert res.detected and abs(res.width_mm - truth_mm) < 0.2
 
