@@ -554,9 +554,11 @@ def analyse_section(
     if cfg.min_points <= n_above < len(above_floor):  # np.sum, not np.all
         s, r, pts, height = s[above_floor], r[above_floor], pts[above_floor], height[above_floor]
         cam, end_s = cam[above_floor], end_s[above_floor]
-    if cfg.ghost_drop_mm > 0:
+    if cfg.ghost_drop_mm > 0 or cfg.ghost_above_reach_mm > 0:
         drop = max(cfg.ghost_drop_mm, 10.0 * noise)
-        real = ~ghost_points(s, height, reach_mm=cfg.ghost_reach_mm, drop_mm=drop)
+        real = np.ones(len(s), dtype=bool)
+        if cfg.ghost_drop_mm > 0:
+            real &= ~ghost_points(s, height, reach_mm=cfg.ghost_reach_mm, drop_mm=drop)
         if cfg.ghost_above_reach_mm > 0:
             up = max(cfg.ghost_above_drop_mm, drop)
             real &= ~ghost_points(s, height, reach_mm=cfg.ghost_above_reach_mm, drop_mm=up, above=True)
