@@ -115,7 +115,9 @@ class PipelineSettings:
     min_stripe_points: int = 15
     mono_agree_px: float = 0.7  # a single-camera (ray x laser plane) point must land this near a centre
     one_sided: bool = True  # "ours": a bead found in one image only is searched for in the other's band
-    min_confidence: float = 0.1  # below this a section is reported as not measured ("low_confidence")
+    # below this a section is reported as not measured ("low_confidence"). Over 1,788 bench sections (6 seeds,
+    # 13 December) the 7 under 0.05 included 4 read 2.5-9.7 mm off; the 8 at 0.05-0.1 were within 0.27 mm
+    min_confidence: float = 0.05
     # a profile lower than this fraction of the detected bead's height (the refined cascade points') is not
     # that bead: the stripe in the boxes missed it (one trial in 560 on the bench read 0.6 mm for a 5.2 mm
     # bead; the next-lowest ratio was 0.93). Reported as not measured ("profile_below_detection").

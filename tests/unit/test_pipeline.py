@@ -431,6 +431,39 @@ def test_no_bead_in_the_profile_of_a_box_framing_only_the_crown_is_measured_agai
     assert abs(res.height_mm - pair.truth["height_mm"]) < 0.1
 
 
+def test_a_one_sided_section_at_low_but_sufficient_confidence_is_reported() -> None:
+    """A 20.2 mm black bead found in the right image only (bench seed 31337, section 32): measured one-sided
+    at confidence 0.089, 0.003 mm off. Under the 0.1 floor used until 13 December it was not reported. The
+    right detection is the shipped cascade's, replayed."""
+    from simulators.optics import SectionConfig, render_random_section
+    from station.measure.mtcnn import Detection
+
+    right = Detection(
+        (440.6, 511.28, 780.57, 545.79),
+        1.0,
+        np.array([[606.33, 515.28], [444.6, 541.47], [776.56, 541.35], [444.6, 541.79], [776.57, 541.58]]),
+        (426.38, 500.67, 799.42, 566.05),
+    )
+
+    class RightOnly:
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def detect(self, image: np.ndarray) -> list[Detection]:
+            self.calls += 1
+            return [] if self.calls == 1 else [right]
+
+    pair = render_random_section(1739223629, glue="black", bead_present=True, config=SectionConfig())
+    res = BeadMeasurer(pair.stereo, RightOnly()).measure(pair.left, pair.right)
+    assert res.detected and "one_side_detected" in res.flags
+    assert 0.05 <= res.confidence < 0.1
+    assert abs(res.width_mm - pair.truth["width_mm"]) < 0.1
+    old_floor = BeadMeasurer(pair.stereo, RightOnly(), PipelineSettings(min_confidence=0.1)).measure(
+        pair.left, pair.right
+    )
+    assert not old_floor.detected and "low_confidence" in old_floor.flags
+
+
 def test_roi_across_margin_grows_with_the_drift_over_the_along_widening() -> None:
     from station.measure.pipeline import _roi
 
