@@ -293,13 +293,18 @@ class IOBoardEmulator:
 
     # --- observation -------------------------------------------------------------------------------
 
+    # Read under the board's lock: a watchdog trip switches the laser off, latches the fault and records
+    # itself in one step, and a reader between those saw the laser off with no trip yet (a flaky contract
+    # test, 1 run in about 10 on 2 cores).
     @property
     def laser_on(self) -> bool:
-        return self.firmware.state.laser_on
+        with self._lock:
+            return self.firmware.state.laser_on
 
     @property
     def faults(self) -> frozenset[str]:
-        bits = self.firmware.state.faults
+        with self._lock:
+            bits = self.firmware.state.faults
         names = {"watchdog": fw.F_WATCHDOG, "interlock": fw.F_INTERLOCK, "overtemp": fw.F_OVERTEMP}
         names["laser"] = fw.F_LASER
         return frozenset(n for n, b in names.items() if bits & b)

@@ -93,6 +93,35 @@ def test_detach_leaves_the_laser_to_the_watchdog(emulator: IOBoardEmulator) -> N
     assert emulator.watchdog_trips and "watchdog" in emulator.faults
 
 
+def test_the_laser_state_is_read_in_one_step_with_the_watchdog_trip(emulator: IOBoardEmulator) -> None:
+    """A reader must never see the laser off by the watchdog before the trip is latched and recorded (the
+    test above failed that way once in about ten runs). A trip is held open half-way here; the reader
+    waits for it and then sees all of it."""
+    import threading
+    import time
+
+    board = SerialIOBoard(emulator.url, heartbeat_ms=50, watchdog_ms=1000)
+    board.set_laser(True, 100.0)
+    board.detach()
+    lock = emulator._lock  # the board's own lock, as its watchdog thread holds it while tripping
+    halfway = threading.Event()
+
+    def slow_trip() -> None:
+        with lock:
+            emulator.firmware._laser_off()  # the laser is off ...
+            halfway.set()
+            time.sleep(0.2)
+            emulator._trip(time.monotonic())  # ... and only now latched and recorded
+
+    tripper = threading.Thread(target=slow_trip)
+    tripper.start()
+    assert halfway.wait(2.0)
+    seen_on = emulator.laser_on
+    trips = len(emulator.watchdog_trips)
+    tripper.join(2.0)
+    assert not seen_on and trips >= 1 and "watchdog" in emulator.faults
+
+
 def test_heartbeats_keep_the_watchdog_quiet(emulator: IOBoardEmulator) -> None:
     with connected_board(emulator, heartbeat_ms=30, watchdog_ms=400) as board:
         board.set_laser(True, 50.0)
