@@ -15,14 +15,15 @@ from station.measure.pipeline import BeadMeasurer, PipelineSettings, measure_pai
 
 class ReplayedPair:
     """A detector replaying one rendered pair's detections (recorded from the shipped cascade): the left
-    image's first, then the right image's (the pipeline detects left, then right)."""
+    image's first, then the right image's (the pipeline detects left, then right); None: nothing found."""
 
     def __init__(self, left: Any, right: Any) -> None:
         self.left, self.right, self.calls = left, right, 0
 
     def detect(self, image: np.ndarray) -> list[Any]:
         self.calls += 1
-        return [self.left if self.calls == 1 else self.right]
+        found = self.left if self.calls == 1 else self.right
+        return [] if found is None else [found]
 
 
 REQUIRED_KEYS = {
@@ -400,10 +401,10 @@ def test_the_wider_roi_follows_a_flank_that_leaves_the_box_through_its_side() ->
 
 
 def test_no_bead_in_the_profile_of_a_box_framing_only_the_crown_is_measured_again_wider() -> None:
-    """A rendered failure (bench seed 20261213, section 324331284): O-Net's left box on a 10.5 mm white bead
-    ends above its toes and just under its crown, so the left ROI holds the crown's flat stripe only and the
-    section read "no bead". A wider ROI finds the bead. The detections are the shipped cascade's of 13
-    December, replayed."""
+    """A rendered failure (bench seed 20261213, section 261, render seed 324331284): O-Net's left box on a
+    10.5 mm white bead ends above its toes and just under its crown, so the left ROI holds the crown's flat
+    stripe only and the section read "no bead". A wider ROI finds the bead. The detections are the shipped
+    cascade's of 13 December, replayed."""
     from simulators.optics import SectionConfig, render_random_section
     from station.measure.mtcnn import Detection
 
@@ -445,22 +446,14 @@ def test_a_one_sided_section_at_low_but_sufficient_confidence_is_reported() -> N
         (426.38, 500.67, 799.42, 566.05),
     )
 
-    class RightOnly:
-        def __init__(self) -> None:
-            self.calls = 0
-
-        def detect(self, image: np.ndarray) -> list[Detection]:
-            self.calls += 1
-            return [] if self.calls == 1 else [right]
-
     pair = render_random_section(1739223629, glue="black", bead_present=True, config=SectionConfig())
-    res = BeadMeasurer(pair.stereo, RightOnly()).measure(pair.left, pair.right)
+    res = BeadMeasurer(pair.stereo, ReplayedPair(None, right)).measure(pair.left, pair.right)
     assert res.detected and "one_side_detected" in res.flags
     assert 0.05 <= res.confidence < 0.1
     assert abs(res.width_mm - pair.truth["width_mm"]) < 0.1
-    old_floor = BeadMeasurer(pair.stereo, RightOnly(), PipelineSettings(min_confidence=0.1)).measure(
-        pair.left, pair.right
-    )
+    old_floor = BeadMeasurer(
+        pair.stereo, ReplayedPair(None, right), PipelineSettings(min_confidence=0.1)
+    ).measure(pair.left, pair.right)
     assert not old_floor.detected and "low_confidence" in old_floor.flags
 
 
