@@ -162,6 +162,8 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
         "stripe_band": bool(getattr(cascade, "stripe_band", False)),
         "band_margin": getattr(cascade, "band_margin", None),
         "max_size_px": getattr(cascade, "max_size_px", None),
+        "keypoint_passes": list(getattr(cascade, "keypoint_passes", ())),
+        "wide_levels": list(getattr(cascade, "wide_levels", ())),
     }
     return {
         "bench": "cascade",

@@ -38,8 +38,16 @@ def _cascade(args: argparse.Namespace) -> Cascade:
     passes = args.keypoint_passes
     if passes is not None and not all(0.05 <= v <= 1.0 for v in passes):
         raise InputError(f"--keypoint-passes: expected shares of the box side in [0.05, 1], got {passes}")
+    wide = args.wide_levels
+    if wide is not None and len(wide) not in (0, 2):
+        raise InputError(f"--wide-levels: expected no value (off) or STRETCH MIN_PX, got {wide}")
     return Cascade(
-        folder, min_size_px=args.min_size, thresholds=thresholds, factor=args.factor, keypoint_passes=passes
+        folder,
+        min_size_px=args.min_size,
+        thresholds=thresholds,
+        factor=args.factor,
+        keypoint_passes=passes,
+        wide_levels=wide,
     )
 
 
@@ -110,6 +118,7 @@ def _eval(args: argparse.Namespace) -> int:
             "min_size_px": cascade.min_size_px,
             "thresholds": list(cascade.thresholds),
             "factor": cascade.factor,
+            "wide_levels": list(cascade.wide_levels),
             "match_iou": 0.5,
             **metrics,
         }
@@ -174,6 +183,16 @@ def _cascade_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="L-Net passes (patch side / box side) where the folder has lnet.onnx; no value: O-Net's key "
         "points as published (default: the models' cascade.json)",
+    )
+    p.add_argument(
+        "--wide-levels",
+        type=float,
+        nargs="*",
+        metavar="V",
+        default=None,
+        help="STRETCH MIN_PX: where the square levels frame nothing, P-Net once more on levels STRETCH "
+        "times coarser along the stripe, for windows at least MIN_PX long; no value: off, MTCNN as "
+        "published (default: the models' cascade.json)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON document")
 

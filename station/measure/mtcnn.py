@@ -39,6 +39,14 @@ Speed (the same detections, faster):
 Not the published cascade: :meth:`Cascade.detect_near` runs R-Net and O-Net alone on squares of a size the
 other camera of a stereo pair has already seen, where the stripe crosses its epipolar band (half the time
 of :meth:`Cascade.detect_in`; other boxes than it finds, so pipeline.py uses it only when asked).
+
+Not the published cascade either: ``wide_levels`` (``cascade.json``; off by default). Where the square
+levels give no detection at all, P-Net runs once more on levels resampled ``stretch`` times coarser along
+the stripe, so a 12 x 12 window frames a region ``stretch`` times longer than it is tall; R-Net and O-Net
+then see the usual squared crops. Why: a flat bead (164 x 17 px) fills a tenth of a square window, and no
+P-Net square frames it; stretched 3 x it is a 55 x 17 px bead, the shape P-Net knows. Only images with no
+detection pay for the second pass (a bead-free image about 1.7 ms), so every detection the square levels
+make is unchanged.
 """
 
 from __future__ import annotations
@@ -130,6 +138,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
         "max_size_px": None,
         "keypoint_box_margin_px": None,
         "keypoint_passes": [],
+        "wide_levels": [],
         "measurement": {},
     }
     path = model_dir / SETTINGS_FILE
@@ -149,6 +158,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             "max_size_px",
             "keypoint_box_margin_px",
             "keypoint_passes",
+            "wide_levels",
             "measurement",
         )
         settings.update({k: doc[k] for k in keys if k in doc})
@@ -284,6 +294,7 @@ class Cascade:
         max_size_px: float | None = None,
         keypoint_box_margin_px: float | None = None,
         keypoint_passes: Sequence[float] | None = None,
+        wide_levels: Sequence[float] | None = None,
     ) -> None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         defaults = read_settings(folder)
@@ -297,12 +308,23 @@ class Cascade:
             defaults["keypoint_box_margin_px"] if keypoint_box_margin_px is None else keypoint_box_margin_px
         )
         passes = tuple(defaults["keypoint_passes"] if keypoint_passes is None else keypoint_passes)
+        wide = tuple(defaults["wide_levels"] if wide_levels is None else wide_levels)
         if not all(isinstance(v, int | float) and 0.05 <= float(v) <= 1.0 for v in passes):
             raise InputError(f"keypoint_passes must be shares of the box side in [0.05, 1], got {passes}")
         if kp_margin is not None and not 0.0 <= float(kp_margin) <= 50.0:
             raise InputError(f"keypoint_box_margin_px must lie in [0, 50] px, got {kp_margin}")
         if max_size is not None and not float(max_size) >= min_size_px:
             raise InputError(f"max_size_px must be >= min_size_px ({min_size_px}), got {max_size}")
+        if wide and not (
+            len(wide) == 2
+            and all(isinstance(v, int | float) for v in wide)
+            and 1.0 < float(wide[0]) <= 8.0
+            and float(wide[1]) >= PNET_CELL_PX
+        ):
+            raise InputError(
+                "wide_levels must be [] or [stretch in (1, 8], smallest window along the stripe >= "
+                f"{PNET_CELL_PX} px], got {list(wide)}"
+            )
         if not 0.0 <= band_margin <= 10.0:
             raise InputError(f"band_margin must lie in [0, 10] window sides, got {band_margin}")
         if len(thresholds) != 3:
@@ -321,6 +343,9 @@ class Cascade:
         self.max_size_px = None if max_size is None else float(max_size)
         # final box = key-point hull + this margin (None: O-Net's regressed box, MTCNN as published)
         self.keypoint_box_margin_px = None if kp_margin is None else float(kp_margin)
+        # extra levels resampled ``stretch`` times coarser along the stripe, for windows at least ``min px``
+        # long there: a 12 x 12 window then frames a bead ``stretch`` times wider than it is tall. () : none
+        self.wide_levels: tuple[float, ...] = (float(wide[0]), float(wide[1])) if wide else ()
         self.band_settings = BandSettings()
         t1 = self.thresholds[0]
         self._logit_cut = math.log(t1 / (1.0 - t1)) - LOGIT_MARGIN if 0.0 < t1 < 1.0 else -math.inf
@@ -375,6 +400,7 @@ class Cascade:
         band: StripeBand | bool | None = True,
         integral: np.ndarray | None = None,
         window_px: tuple[float, float] | None = None,
+        wide: bool = False,
     ) -> np.ndarray:
         """P-Net over the pyramid -> calibrated, squared, fixed boxes (N x 5: x1 y1 x2 y2 score, 1-based).
 
@@ -383,6 +409,7 @@ class Cascade:
         The pyramid scales, the cells' values and the box arithmetic are those of the whole image.
         ``integral``: ``cv2.integral(image)`` if the caller has it. ``window_px`` (smallest, largest): scan
         only the levels whose P-Net window side lies in that range (a bead whose size is already known).
+        ``wide``: scan the wide levels (``wide_levels``) instead of the square ones.
         """
         if band is True:
             band = self.find_band(image)
@@ -394,32 +421,28 @@ class Cascade:
             integral = cv2.integral(image)
         # P-Net on every tile of every level first, keeping the cells that can pass the threshold, so that
         # one Softmax run gives all their probabilities (merged heads: P-Net returns logits)
-        tiles: list[tuple[int, float, _Cells]] = []
-        for k, scale in enumerate(pyramid_scales(height, width, self.min_size_px, self.factor)):
-            if self.max_size_px is not None and PNET_CELL_PX / scale > self.max_size_px:
-                break  # the scales fall: every later window is larger still
-            if window_px is not None and not window_px[0] <= PNET_CELL_PX / scale <= window_px[1]:
-                continue
-            hs, ws = math.ceil(height * scale), math.ceil(width * scale)
+        tiles: list[tuple[int, tuple[float, float], _Cells]] = []
+        for k, (sy, sx) in enumerate(self._levels(height, width, band, window_px, wide)):
+            hs, ws = math.ceil(height * sy), math.ceil(width * sx)
             if band is None or integral is None:
                 level = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
-                tiles.append((k, scale, self._pnet_cells(level, 0, 0)))
+                tiles.append((k, (sy, sx), self._pnet_cells(level, 0, 0)))
                 continue
-            margin = self.band_margin * PNET_CELL_PX / scale
+            margin = self.band_margin * PNET_CELL_PX / max(sy, sx)
             for r_cells, c_cells in band_tiles(band, (height, width), (hs, ws), margin):
                 rows = cells_to_level_span(*r_cells, hs)
                 cols = cells_to_level_span(*c_cells, ws)
                 level = area_level(integral, (hs, ws), rows, cols)
-                tiles.append((k, scale, self._pnet_cells(level, r_cells[0], c_cells[0])))
+                tiles.append((k, (sy, sx), self._pnet_cells(level, r_cells[0], c_cells[0])))
         scores = self._pnet_scores([t[2] for t in tiles])
         found: list[np.ndarray] = []
         per_level: list[np.ndarray] = []
-        for n, (k, scale, cells) in enumerate(tiles):
+        for n, (k, (sy, sx), cells) in enumerate(tiles):
             passing = scores[n] >= self.thresholds[0]
             if np.any(passing):
                 c_rows, c_cols, _, offsets = cells
                 per_level.append(
-                    cell_boxes(c_rows[passing], c_cols[passing], scores[n][passing], offsets[passing], scale)
+                    cell_boxes(c_rows[passing], c_cols[passing], scores[n][passing], offsets[passing], sy, sx)
                 )
             if n + 1 == len(tiles) or tiles[n + 1][0] != k:  # the level's last tile
                 if per_level:
@@ -434,6 +457,37 @@ class Cascade:
         boxes = boxes[nms(boxes[:, :4], boxes[:, 4], 0.7, "Union")]
         calibrated = regress(boxes[:, :4], boxes[:, 5:9], plus_one=False)
         return np.column_stack([fix_boxes(square_boxes(calibrated)), boxes[:, 4]])
+
+    def _levels(
+        self,
+        height: int,
+        width: int,
+        band: StripeBand | None,
+        window_px: tuple[float, float] | None,
+        wide: bool,
+    ) -> list[tuple[float, float]]:
+        """The pyramid's (row scale, column scale) pairs: MTCNN's square levels, or the wide ones.
+
+        A wide level has the square level's scale across the stripe and 1 / stretch of it along the stripe
+        (along the columns unless the band is taller than wide), for windows from ``wide_levels``' min to
+        ``max_size_px`` long there. ``window_px`` (smallest, largest) keeps the levels whose window side
+        (along the stripe, for the wide ones) lies in that range.
+        """
+        if wide and not self.wide_levels:
+            return []
+        stretch, min_px = (self.wide_levels[0], self.wide_levels[1]) if wide else (1.0, 0.0)
+        along_rows = band is not None and band.height_px > band.width_px
+        levels: list[tuple[float, float]] = []
+        for scale in pyramid_scales(height, width, self.min_size_px, self.factor):
+            side = PNET_CELL_PX / scale * stretch  # along the stripe
+            if self.max_size_px is not None and side > self.max_size_px:
+                break  # the scales fall: every later window is larger still
+            if side < min_px or (window_px is not None and not window_px[0] <= side <= window_px[1]):
+                continue
+            level = (scale / stretch, scale) if along_rows else (scale, scale / stretch)
+            if min(math.ceil(height * level[0]), math.ceil(width * level[1])) >= PNET_CELL_PX:
+                levels.append(level)
+        return levels
 
     def _pnet_cells(self, level: np.ndarray, r_first: int, c_first: int) -> _Cells:
         """P-Net on (a part of) one pyramid level -> the cells that may pass the P-Net threshold.
@@ -617,6 +671,9 @@ class Cascade:
         integral = cv2.integral(image)  # shared: banded pyramid levels and the R-Net / O-Net crops
         boxes = self.stage2(image, self.stage1(image, band, integral, window_px), integral)
         boxes, points = self.stage3(image, boxes, integral)
+        if boxes.shape[0] == 0 and self.wide_levels:  # nothing framed: once more with the wide levels
+            found = self.stage1(image, self.last_band, integral, window_px, wide=True)
+            boxes, points = self.stage3(image, self.stage2(image, found, integral), integral)
         return self._final(boxes, self.refine_keypoints(image, boxes, points, integral))
 
     def refine_keypoints(

@@ -212,13 +212,21 @@ def generate_boxes(
 
 
 def cell_boxes(
-    rows: np.ndarray, cols: np.ndarray, score: np.ndarray, offsets: np.ndarray, scale: float
+    rows: np.ndarray,
+    cols: np.ndarray,
+    score: np.ndarray,
+    offsets: np.ndarray,
+    scale: float,
+    scale_cols: float | None = None,
 ) -> np.ndarray:
-    """Cells (row, column of a level's map) -> rows (x1, y1, x2, y2, score, dx1, dy1, dx2, dy2), 1-based."""
+    """Cells (row, column of a level's map) -> rows (x1, y1, x2, y2, score, dx1, dy1, dx2, dy2), 1-based.
+
+    ``scale_cols``: the level's column scale where it differs from its row scale (a wide level)."""
+    sx = scale if scale_cols is None else scale_cols
     out = np.empty((rows.size, 9), dtype=np.float64)
-    out[:, 0] = np.trunc((PNET_STRIDE_PX * cols + 1) / scale)
+    out[:, 0] = np.trunc((PNET_STRIDE_PX * cols + 1) / sx)
     out[:, 1] = np.trunc((PNET_STRIDE_PX * rows + 1) / scale)
-    out[:, 2] = np.trunc((PNET_STRIDE_PX * cols + PNET_CELL_PX) / scale)
+    out[:, 2] = np.trunc((PNET_STRIDE_PX * cols + PNET_CELL_PX) / sx)
     out[:, 3] = np.trunc((PNET_STRIDE_PX * rows + PNET_CELL_PX) / scale)
     out[:, 4] = score
     out[:, 5:9] = offsets

@@ -183,6 +183,21 @@ def test_bad_thresholds_and_cascade_settings_are_refused(
     assert "factor" in capsys.readouterr().err
     assert main(["mtcnn", "detect", image, "--keypoint-passes", "0.5", "3"]) == 2
     assert "--keypoint-passes" in capsys.readouterr().err
+    assert main(["mtcnn", "detect", image, "--wide-levels", "3"]) == 2
+    assert "--wide-levels" in capsys.readouterr().err
+    assert main(["mtcnn", "detect", image, "--wide-levels", "1", "100"]) == 2
+    assert "wide_levels" in capsys.readouterr().err
+
+
+def test_wide_levels_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from simulators.optics import pair_seed, render_random_section
+
+    # tuning set 930000 item 171: a flat white bead (80 x 13 px) that only the wide levels frame
+    image = tmp_path / "flat.png"
+    cv2.imwrite(str(image), render_random_section(pair_seed(930000, 171), glue=None).right)
+    assert len(_run_json(["mtcnn", "detect", str(image), "--json"], capsys)["detections"]) == 1
+    off = _run_json(["mtcnn", "detect", str(image), "--wide-levels", "--json"], capsys)
+    assert off["detections"] == []
 
 
 def test_detect_with_no_keypoint_passes_prints_o_nets_points(
