@@ -480,9 +480,11 @@ class BeadMeasurer:
                 return result
             flags.append("fallback_refined")
             # the fallback is the cascade pair's refined points; where the two images' points disagree it
-            # has nothing to stand on (2 of 2 such sections in 900 + 270 on the bench were 0.4-2.5 mm off):
-            # reported as not measured, its values kept under detections["rejected"]
-            trust = 0.0 if "lr_disagreement" in flags else 1.0
+            # has nothing to stand on (2 of 2 such sections in 900 + 270 on the bench were 0.4-2.5 mm off),
+            # nor where a refined point found no stripe under it (an 11.7 x 5.9 mm black bead whose crown
+            # the stripe did not show read 1.06 mm high): reported as not measured, its values kept under
+            # detections["rejected"]
+            trust = 0.0 if {"lr_disagreement", "keypoint_off_stripe"} & set(flags) else 1.0
             return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, 0.5 * score, clock, trust)
         flags += section.flags
         flags += self._coverage_flags(cloud)

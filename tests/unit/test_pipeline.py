@@ -457,6 +457,35 @@ def test_a_one_sided_section_at_low_but_sufficient_confidence_is_reported() -> N
     assert not old_floor.detected and "low_confidence" in old_floor.flags
 
 
+def test_a_fallback_whose_refined_points_find_no_stripe_is_not_measured() -> None:
+    """A rendered failure (bench seed 20261213, section 251, render seed 2652915082): an 11.7 x 5.9 mm black
+    bead whose crown the stripe does not show ("bead_zone_unseen"). Both boxes frame its foot only, so the
+    fallback to the paper's refined points read 1.06 mm high; their apex has no stripe under it. The
+    detections are the shipped cascade's of 13 December (the left one from its wide levels), replayed."""
+    from simulators.optics import SectionConfig, render_random_section
+    from station.measure.mtcnn import Detection
+
+    left = Detection(
+        (702.82, 507.61, 914.37, 516.76),
+        0.8268,
+        np.array([[813.64, 512.07], [706.84, 512.64], [910.37, 511.68], [706.82, 512.76], [910.37, 511.61]]),
+        (683.55, 488.85, 921.72, 536.34),
+    )
+    right = Detection(
+        (721.11, 525.36, 933.0, 539.36),
+        0.9599,
+        np.array([[821.42, 529.36], [725.12, 535.05], [929.0, 535.36], [725.11, 535.17], [929.0, 535.35]]),
+        (711.25, 509.84, 942.72, 557.42),
+    )
+
+    pair = render_random_section(2652915082, glue="black", bead_present=True, config=SectionConfig())
+    res = BeadMeasurer(pair.stereo, ReplayedPair(left, right)).measure(pair.left, pair.right)
+    assert {"fallback_refined", "keypoint_off_stripe"} <= set(res.flags)
+    assert not res.detected and res.width_mm is None
+    rejected = res.detections["rejected"]
+    assert rejected["height_mm"] < 0.5 * pair.truth["height_mm"]  # kept, and as wrong as it was
+
+
 def test_roi_across_margin_grows_with_the_drift_over_the_along_widening() -> None:
     from station.measure.pipeline import _roi
 
