@@ -164,6 +164,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
         "max_size_px": getattr(cascade, "max_size_px", None),
         "keypoint_passes": list(getattr(cascade, "keypoint_passes", ())),
         "wide_levels": list(getattr(cascade, "wide_levels", ())),
+        "fallback_min_size_px": getattr(cascade, "fallback_min_size_px", None),
     }
     return {
         "bench": "cascade",

@@ -48,6 +48,7 @@ def _cascade(args: argparse.Namespace) -> Cascade:
         factor=args.factor,
         keypoint_passes=passes,
         wide_levels=wide,
+        fallback_min_size_px=args.fallback_min_size,
     )
 
 
@@ -119,6 +120,7 @@ def _eval(args: argparse.Namespace) -> int:
             "thresholds": list(cascade.thresholds),
             "factor": cascade.factor,
             "wide_levels": list(cascade.wide_levels),
+            "fallback_min_size_px": cascade.fallback_min_size_px,
             "match_iou": 0.5,
             **metrics,
         }
@@ -193,6 +195,14 @@ def _cascade_options(p: argparse.ArgumentParser) -> None:
         help="STRETCH MIN_PX: where the square levels frame nothing, P-Net once more on levels STRETCH "
         "times coarser along the stripe, for windows at least MIN_PX long; no value: off, MTCNN as "
         "published (default: the models' cascade.json)",
+    )
+    p.add_argument(
+        "--fallback-min-size",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="where the first pass frames nothing, P-Net once more on square windows from PX up to the min "
+        "size; 0: off (default: the models' cascade.json)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON document")
 

@@ -40,13 +40,20 @@ Not the published cascade: :meth:`Cascade.detect_near` runs R-Net and O-Net alon
 other camera of a stereo pair has already seen, where the stripe crosses its epipolar band (half the time
 of :meth:`Cascade.detect_in`; other boxes than it finds, so pipeline.py uses it only when asked).
 
-Not the published cascade either: ``wide_levels`` (``cascade.json``; off by default). Where the square
-levels give no detection at all, P-Net runs once more on levels resampled ``stretch`` times coarser along
-the stripe, so a 12 x 12 window frames a region ``stretch`` times longer than it is tall; R-Net and O-Net
-then see the usual squared crops. Why: a flat bead (164 x 17 px) fills a tenth of a square window, and no
-P-Net square frames it; stretched 3 x it is a 55 x 17 px bead, the shape P-Net knows. Only images with no
-detection pay for the second pass (a bead-free image about 1.7 ms), so every detection the square levels
-make is unchanged.
+Not the published cascade either: the second pass (``cascade.json``; off by default). Where the square
+levels give no detection at all, P-Net runs once more, on two kinds of level, and R-Net and O-Net then see
+the usual squared crops:
+
+- ``wide_levels`` (stretch, min px): levels resampled ``stretch`` times coarser along the stripe, so a
+  12 x 12 window frames a region ``stretch`` times longer than it is tall. Why: a flat bead (164 x 17 px)
+  fills a tenth of a square window, and no P-Net square frames it; stretched 3 x it is a 55 x 17 px bead,
+  the shape P-Net knows.
+- ``fallback_min_size_px``: square levels for windows from this size up to under ``min_size_px``. Why: a
+  bead smaller than the min size (a 0.8 mm bead, 22 px) would otherwise be "no bead", and the min size is
+  what keeps the first pass fast.
+
+Only images with no detection pay for it (a bead-free image about 6 ms more), so every detection of the
+first pass is unchanged.
 """
 
 from __future__ import annotations
@@ -139,6 +146,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
         "keypoint_box_margin_px": None,
         "keypoint_passes": [],
         "wide_levels": [],
+        "fallback_min_size_px": None,
         "measurement": {},
     }
     path = model_dir / SETTINGS_FILE
@@ -159,6 +167,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             "keypoint_box_margin_px",
             "keypoint_passes",
             "wide_levels",
+            "fallback_min_size_px",
             "measurement",
         )
         settings.update({k: doc[k] for k in keys if k in doc})
@@ -295,6 +304,7 @@ class Cascade:
         keypoint_box_margin_px: float | None = None,
         keypoint_passes: Sequence[float] | None = None,
         wide_levels: Sequence[float] | None = None,
+        fallback_min_size_px: float | None = None,
     ) -> None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         defaults = read_settings(folder)
@@ -309,6 +319,9 @@ class Cascade:
         )
         passes = tuple(defaults["keypoint_passes"] if keypoint_passes is None else keypoint_passes)
         wide = tuple(defaults["wide_levels"] if wide_levels is None else wide_levels)
+        fallback_min = (
+            defaults["fallback_min_size_px"] if fallback_min_size_px is None else fallback_min_size_px
+        )
         if not all(isinstance(v, int | float) and 0.05 <= float(v) <= 1.0 for v in passes):
             raise InputError(f"keypoint_passes must be shares of the box side in [0.05, 1], got {passes}")
         if kp_margin is not None and not 0.0 <= float(kp_margin) <= 50.0:
@@ -324,6 +337,14 @@ class Cascade:
             raise InputError(
                 "wide_levels must be [] or [stretch in (1, 8], smallest window along the stripe >= "
                 f"{PNET_CELL_PX} px], got {list(wide)}"
+            )
+        if fallback_min is not None and not (
+            isinstance(fallback_min, int | float)
+            and (fallback_min == 0 or float(fallback_min) >= PNET_CELL_PX)
+        ):
+            raise InputError(
+                f"fallback_min_size_px must be null, 0 (off) or at least {PNET_CELL_PX} px (at or above "
+                f"min_size_px it adds nothing), got {fallback_min!r}"
             )
         if not 0.0 <= band_margin <= 10.0:
             raise InputError(f"band_margin must lie in [0, 10] window sides, got {band_margin}")
@@ -346,6 +367,8 @@ class Cascade:
         # extra levels resampled ``stretch`` times coarser along the stripe, for windows at least ``min px``
         # long there: a 12 x 12 window then frames a bead ``stretch`` times wider than it is tall. () : none
         self.wide_levels: tuple[float, ...] = (float(wide[0]), float(wide[1])) if wide else ()
+        # ... and the square windows from this size up to under min_size_px (None: none)
+        self.fallback_min_size_px = float(fallback_min) if fallback_min else None
         self.band_settings = BandSettings()
         t1 = self.thresholds[0]
         self._logit_cut = math.log(t1 / (1.0 - t1)) - LOGIT_MARGIN if 0.0 < t1 < 1.0 else -math.inf
@@ -374,6 +397,13 @@ class Cascade:
             self.lnet = KeypointNet(session, lnet_path, self.channels)
             self.keypoint_passes = tuple(float(v) for v in passes)
 
+    @property
+    def has_second_pass(self) -> bool:
+        """Whether an image where nothing is framed is scanned once more (smaller and wider windows)."""
+        return bool(self.wide_levels) or (
+            self.fallback_min_size_px is not None and self.fallback_min_size_px < self.min_size_px
+        )
+
     # -- stages (public so training can mine the detections of the earlier stages) --------------------
     def prepare(self, image: np.ndarray) -> np.ndarray:
         """Check the image and bring it to the model's channel count (grey or RGB), uint8."""
@@ -400,7 +430,7 @@ class Cascade:
         band: StripeBand | bool | None = True,
         integral: np.ndarray | None = None,
         window_px: tuple[float, float] | None = None,
-        wide: bool = False,
+        second: bool = False,
     ) -> np.ndarray:
         """P-Net over the pyramid -> calibrated, squared, fixed boxes (N x 5: x1 y1 x2 y2 score, 1-based).
 
@@ -409,7 +439,7 @@ class Cascade:
         The pyramid scales, the cells' values and the box arithmetic are those of the whole image.
         ``integral``: ``cv2.integral(image)`` if the caller has it. ``window_px`` (smallest, largest): scan
         only the levels whose P-Net window side lies in that range (a bead whose size is already known).
-        ``wide``: scan the wide levels (``wide_levels``) instead of the square ones.
+        ``second``: scan the second pass's levels (``fallback_min_size_px``, ``wide_levels``) instead.
         """
         if band is True:
             band = self.find_band(image)
@@ -422,7 +452,7 @@ class Cascade:
         # P-Net on every tile of every level first, keeping the cells that can pass the threshold, so that
         # one Softmax run gives all their probabilities (merged heads: P-Net returns logits)
         tiles: list[tuple[int, tuple[float, float], _Cells]] = []
-        for k, (sy, sx) in enumerate(self._levels(height, width, band, window_px, wide)):
+        for k, (sy, sx) in enumerate(self._levels(height, width, band, window_px, second)):
             hs, ws = math.ceil(height * sy), math.ceil(width * sx)
             if band is None or integral is None:
                 level = cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
@@ -464,27 +494,49 @@ class Cascade:
         width: int,
         band: StripeBand | None,
         window_px: tuple[float, float] | None,
-        wide: bool,
+        second: bool,
     ) -> list[tuple[float, float]]:
-        """The pyramid's (row scale, column scale) pairs: MTCNN's square levels, or the wide ones.
+        """The pyramid's (row scale, column scale) pairs: MTCNN's square levels, or the second pass's.
 
-        A wide level has the square level's scale across the stripe and 1 / stretch of it along the stripe
-        (along the columns unless the band is taller than wide), for windows from ``wide_levels``' min to
-        ``max_size_px`` long there. ``window_px`` (smallest, largest) keeps the levels whose window side
-        (along the stripe, for the wide ones) lies in that range.
+        The second pass (where the first framed nothing) scans the square levels for windows from
+        ``fallback_min_size_px`` up to under ``min_size_px``, then the wide levels: the square level's scale
+        across the stripe and 1 / stretch of it along the stripe (along the columns unless the band is
+        taller than wide), for windows from ``wide_levels``' min to ``max_size_px`` long there.
+        ``window_px`` (smallest, largest) keeps the levels whose window side (along the stripe, for the wide
+        ones) lies in that range.
         """
-        if wide and not self.wide_levels:
-            return []
-        stretch, min_px = (self.wide_levels[0], self.wide_levels[1]) if wide else (1.0, 0.0)
         along_rows = band is not None and band.height_px > band.width_px
+        if not second:
+            return self._scan(height, width, self.min_size_px, (1.0, 0.0), along_rows, window_px)
         levels: list[tuple[float, float]] = []
-        for scale in pyramid_scales(height, width, self.min_size_px, self.factor):
-            side = PNET_CELL_PX / scale * stretch  # along the stripe
+        if self.fallback_min_size_px is not None:
+            small = self._scan(height, width, self.fallback_min_size_px, (1.0, 0.0), along_rows, window_px)
+            levels += [lv for lv in small if PNET_CELL_PX / lv[0] < self.min_size_px]
+        if self.wide_levels:
+            stretch = (self.wide_levels[0], self.wide_levels[1])
+            levels += self._scan(height, width, self.min_size_px, stretch, along_rows, window_px)
+        return levels
+
+    def _scan(
+        self,
+        height: int,
+        width: int,
+        min_size_px: float,
+        stretch: tuple[float, float],
+        along_rows: bool,
+        window_px: tuple[float, float] | None,
+    ) -> list[tuple[float, float]]:
+        """The levels of one pyramid from ``min_size_px``; ``stretch`` (factor, min window px along the
+        stripe) makes them wide, (1, 0) leaves them square."""
+        factor, min_along_px = stretch
+        levels: list[tuple[float, float]] = []
+        for scale in pyramid_scales(height, width, min_size_px, self.factor):
+            side = PNET_CELL_PX / scale * factor  # along the stripe
             if self.max_size_px is not None and side > self.max_size_px:
                 break  # the scales fall: every later window is larger still
-            if side < min_px or (window_px is not None and not window_px[0] <= side <= window_px[1]):
+            if side < min_along_px or (window_px is not None and not window_px[0] <= side <= window_px[1]):
                 continue
-            level = (scale / stretch, scale) if along_rows else (scale, scale / stretch)
+            level = (scale / factor, scale) if along_rows else (scale, scale / factor)
             if min(math.ceil(height * level[0]), math.ceil(width * level[1])) >= PNET_CELL_PX:
                 levels.append(level)
         return levels
@@ -671,8 +723,8 @@ class Cascade:
         integral = cv2.integral(image)  # shared: banded pyramid levels and the R-Net / O-Net crops
         boxes = self.stage2(image, self.stage1(image, band, integral, window_px), integral)
         boxes, points = self.stage3(image, boxes, integral)
-        if boxes.shape[0] == 0 and self.wide_levels:  # nothing framed: once more with the wide levels
-            found = self.stage1(image, self.last_band, integral, window_px, wide=True)
+        if boxes.shape[0] == 0 and self.has_second_pass:  # nothing framed: smaller and wider windows
+            found = self.stage1(image, self.last_band, integral, window_px, second=True)
             boxes, points = self.stage3(image, self.stage2(image, found, integral), integral)
         return self._final(boxes, self.refine_keypoints(image, boxes, points, integral))
 

@@ -187,6 +187,8 @@ def test_bad_thresholds_and_cascade_settings_are_refused(
     assert "--wide-levels" in capsys.readouterr().err
     assert main(["mtcnn", "detect", image, "--wide-levels", "1", "100"]) == 2
     assert "wide_levels" in capsys.readouterr().err
+    assert main(["mtcnn", "detect", image, "--fallback-min-size", "5"]) == 2
+    assert "fallback_min_size_px" in capsys.readouterr().err
 
 
 def test_wide_levels_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -196,7 +198,9 @@ def test_wide_levels_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureF
     image = tmp_path / "flat.png"
     cv2.imwrite(str(image), render_random_section(pair_seed(930000, 171), glue=None).right)
     assert len(_run_json(["mtcnn", "detect", str(image), "--json"], capsys)["detections"]) == 1
-    off = _run_json(["mtcnn", "detect", str(image), "--wide-levels", "--json"], capsys)
+    off = _run_json(
+        ["mtcnn", "detect", str(image), "--wide-levels", "--fallback-min-size", "0", "--json"], capsys
+    )
     assert off["detections"] == []
 
 
