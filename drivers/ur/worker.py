@@ -179,13 +179,17 @@ class Worker:
             try:
                 t_ctrl = self.r.getTimestamp()
                 if t_ctrl != last_t:
+                    # stamped after the read: the state had arrived by then. A stamp from before it (the
+                    # loop's ``now``) can precede the state's arrival, and the offset estimate (the fastest
+                    # latency) then put pose_at up to a poll period into the future
+                    t_seen = time.monotonic()
                     last_t = t_ctrl
                     pose = self.r.getActualTCPPose()
                     q = self.r.getActualQ()
                     if len(pose) == 6 and len(q) == 6:
                         batch.append(
                             [
-                                now,
+                                t_seen,
                                 t_ctrl,
                                 *pose,
                                 *q,

@@ -339,6 +339,12 @@ class URControllerSim:
             out: FloatArray = self.arm.q.copy()
             return out
 
+    @property
+    def clock_origin_s(self) -> float:
+        """Host monotonic time of the controller clock's zero: a state stamped ``timestamp`` was computed at
+        host time ``clock_origin_s + timestamp`` (what a driver can only estimate, from arrival times)."""
+        return self._t0
+
     def tcp_pose_at(self, t_s: float) -> FloatArray:
         """``tcp2base`` at host monotonic time ``t_s``, interpolated from the cycle history.
 

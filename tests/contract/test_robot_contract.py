@@ -106,18 +106,28 @@ def test_pose_at_follows_the_true_trajectory_of_a_100_mm_s_move(sim: URControlle
     mover = threading.Thread(target=robot.move_linear, args=(target, 100.0, accel))
     t_start = time.monotonic()
     mover.start()
-    errors = []
+    errors, lags_s = [], []
     try:
         time.sleep(0.15)
         while mover.is_alive():
             t = time.monotonic() - 0.03  # a trigger 30 ms ago
             if t_start + 0.1 < t < t_start + 0.5:
-                truth = _sim_pose_when_computed(sim, t, timeout_s=1.0)
+                # The driver maps host time onto the controller clock by the fastest state's latency (it
+                # cannot see the true one), so its answer is the pose of ``lag`` seconds earlier
+                offset = robot.history.offset_s
+                assert offset is not None
+                lag = offset - sim.clock_origin_s
+                truth = _sim_pose_when_computed(sim, t - lag, timeout_s=1.0)
                 errors.append(float(np.linalg.norm(robot.pose_at(t)[:3, 3] - truth[:3, 3])))
+                lags_s.append(lag)
             time.sleep(0.02)
     finally:
         mover.join(10.0)
     assert len(errors) >= 5
+    # The stream's fastest latency: 0.15-0.22 ms here, also with both cores busy; 0.54 ms in one CI run (0.054
+    # mm at 100 mm/s, where the test used to fail), when the driver process and the simulator's loop, both on
+    # this host's clock, kept a phase
+    assert min(lags_s) >= 0.0 and max(lags_s) < 0.002, lags_s
     # On a quiet machine every error is < 0.02 mm. When the shared CI machine starves the simulator's 500 Hz
     # loop, a state can carry a pose computed up to one tick (2 ms = 0.2 mm at 100 mm/s) after its stamp:
     # a simulator artefact, not the driver's (a real controller's loop is hard real-time).
