@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from station.bench.host import REFERENCE_EVERY, REFERENCE_SAMPLE_REPEATS, host_speed, reference_ms
 from station.calibration.files import StereoCalibration
 from station.errors import ConfigError
 from station.measure.pipeline import BeadMeasurer, PipelineSettings, SectionResult
@@ -289,8 +290,11 @@ def run_accuracy(
             }
         return measurers[key]
 
+    references_ms = [reference_ms(REFERENCE_SAMPLE_REPEATS)]  # the host's speed through the timed part
     t_start = time.perf_counter()
     for i in range(n):
+        if i and i % REFERENCE_EVERY == 0:
+            references_ms.append(reference_ms(REFERENCE_SAMPLE_REPEATS))
         glue = glues[i % len(glues)]
         try:
             pair = render_random_section(pair_seed(seed, i), glue=glue, bead_present=True, config=cfg)
@@ -318,6 +322,8 @@ def run_accuracy(
         samples.append(sample)
         if progress is not None and (i + 1) % max(1, n // 20) == 0:
             progress(f"{i + 1}/{n} sections ({time.perf_counter() - t_start:.0f} s)")
+
+    references_ms.append(reference_ms(REFERENCE_SAMPLE_REPEATS))
 
     # --- repeatability: the same bead, fresh noise
     repeat: dict[tuple[str, str, str], list[float]] = {}
@@ -361,7 +367,7 @@ def run_accuracy(
         progress(f"done in {time.perf_counter() - t_start:.0f} s")
     rows = tabulate(samples, methods, glues, repeat)
     return {
-        "machine": machine_info(),
+        "machine": {**machine_info(), **host_speed(references_ms)},
         "detector": detector_name,
         "calibration": calibration if estimated is None else f"estimated:{stereo_file or 'rendered boards'}",
         "calibration_estimate": estimate_info,
@@ -526,7 +532,15 @@ def format_table(doc: dict[str, Any]) -> str:
         return "-" if v is None else format(v, fmt)
 
     lines = [
-        f"machine: {doc['machine']['cpu']} ({doc['machine']['logical_cpus']} logical CPUs), one thread; "
+        f"machine: {doc['machine']['cpu']} ({doc['machine']['logical_cpus']} logical CPUs), one thread"
+        + (
+            f" (host reference {doc['machine']['reference_ms']:.2f} ms, "
+            f"{doc['machine']['reference_ms_range'][0]:.2f}-{doc['machine']['reference_ms_range'][1]:.2f}; "
+            "lower is faster, station/bench/host.py)"
+            if "reference_ms" in doc["machine"]
+            else ""
+        )
+        + "; "
         f"detector: {doc['detector']}; calibration: {doc['calibration']}; "
         f"{doc['n_measured_sections']} sections, seed {doc['seed']}"
         + (

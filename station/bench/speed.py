@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from station.bench.host import host_speed, reference_ms
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -106,6 +108,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
     pairs = [render_random_section(seed + i) for i in range(count)]
     images = [im for pair in pairs for im in (pair.left, pair.right)]
     cascade.detect(images[0])  # warm the sessions
+    references_ms = [reference_ms()]  # the host's speed before and after the timed loop
     wall, cpu = [], []
     stages: dict[str, list[float]] = {"pnet": [], "rnet": [], "onet": [], "lnet": []}
     stages_cpu: dict[str, list[float]] = {"prep": [], "pnet": [], "rnet": [], "onet": [], "lnet": []}
@@ -155,6 +158,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
             c0 = time.process_time()
             cascade.detect_near(pair.right, region, max(x2 - x1, y2 - y1) + 1.0)
             detect_near_cpu.append(time.process_time() - c0)
+    references_ms.append(reference_ms())
     settings = {
         "min_size_px": cascade.min_size_px,
         "thresholds": list(cascade.thresholds),
@@ -168,7 +172,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
     }
     return {
         "bench": "cascade",
-        "machine": machine(),
+        "machine": {**machine(), **host_speed(references_ms)},
         "images": len(images),
         "image_size_px": list(images[0].shape[::-1]),
         "models": str(cascade.model_dir),

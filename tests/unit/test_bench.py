@@ -70,12 +70,15 @@ def test_tiny_bench_run_renders_measures_and_formats() -> None:
     doc = run_accuracy(2, 5, glues=("white",), methods=("ours", "cascade"), repeats=2, repeat_sections=1)
     assert doc["n_measured_sections"] + doc["n_skipped_no_complete_section"] == 2
     assert doc["machine"]["logical_cpus"] >= 1
+    low, high = doc["machine"]["reference_ms_range"]  # the host's speed, sampled before and after
+    assert 0.0 < low <= doc["machine"]["reference_ms"] <= high
     assert doc["paper"]["mae_mm"] == list(PAPER["mae_mm"])
     methods = {r["method"] for r in doc["rows"]}
     assert methods == {"ours", "cascade"}
     json.dumps(doc)
     text = format_table(doc)
     assert "| paper |" in text and "| white | ours | width |" in text
+    assert f"host reference {doc['machine']['reference_ms']:.2f} ms" in text
     assert set(doc["missed_sections"]) == {"ours", "cascade"}
     for m in doc["missed_sections"]["ours"]:
         assert f"section {m['section']} seed {m['render_seed']}" in text

@@ -25,6 +25,8 @@ def test_render_and_cascade_benches_time_real_work() -> None:
     assert cascade["images"] == 2 and cascade["image_size_px"] == [1280, 1024]
     assert set(cascade["stages_wall"]) == {"pnet", "rnet", "onet", "lnet"}
     assert cascade["wall"]["median_ms"] >= cascade["stages_wall"]["onet"]["median_ms"]
+    assert cascade["machine"]["reference_ms"] > 0.0  # the host's speed beside the figures
+    assert cascade["settings"]["wide_levels"] and cascade["settings"]["fallback_min_size_px"]
 
 
 @pytest.mark.slow
