@@ -64,6 +64,12 @@ class RenderedPairLike(Protocol):
 Renderer = Callable[[int], RenderedPairLike]
 
 
+# the run-time second pass written to cascade.json (station.measure.mtcnn; chosen on the tuning sets
+# 930000 / 951000 and fresh set 980000, docs/mtcnn-training.md): the models do not depend on it
+SECOND_PASS_WIDE_LEVELS = (3.0, 100.0)
+SECOND_PASS_MIN_SIZE_PX = 20.0
+
+
 @dataclass
 class TrainConfig:
     out_dir: Path
@@ -395,6 +401,9 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             "max_size_px": derive_max_size_px(bead_sides_px),
             "keypoint_box_margin_px": derive_keypoint_box_margin_px(items),
             "keypoint_passes": list(config.keypoint_passes) if config.lnet_per_bead > 0 else [],
+            # the second pass where nothing is framed: flat beads and beads under the min size
+            "wide_levels": list(SECOND_PASS_WIDE_LEVELS),
+            "fallback_min_size_px": SECOND_PASS_MIN_SIZE_PX,
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

@@ -102,6 +102,7 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(
     assert cascade.max_size_px is not None and cascade.max_size_px % 50 == 0
     assert 2 * widest_px <= cascade.max_size_px < 2 * widest_px + 50
     assert cascade.stripe_band and cascade.band_margin == 0.0
+    assert cascade.has_second_pass and cascade.wide_levels == (3.0, 100.0)  # as the shipped models run
     assert cascade.keypoint_box_margin_px is not None and cascade.keypoint_box_margin_px >= 0.0
     assert isinstance(cascade.detect(fake_render(99).left), list)
     # rendered images are cached in the work folder, never in the model folder
