@@ -526,17 +526,17 @@ class Cascade:
         along_rows: bool,
         window_px: tuple[float, float] | None,
     ) -> list[tuple[float, float]]:
-        """The levels of one pyramid from ``min_size_px``; ``stretch`` (factor, min window px along the
+        """The levels of one pyramid from ``min_size_px``; ``stretch`` (times, min window px along the
         stripe) makes them wide, (1, 0) leaves them square."""
-        factor, min_along_px = stretch
+        times, min_along_px = stretch
         levels: list[tuple[float, float]] = []
         for scale in pyramid_scales(height, width, min_size_px, self.factor):
-            side = PNET_CELL_PX / scale * factor  # along the stripe
+            side = PNET_CELL_PX / scale * times  # along the stripe
             if self.max_size_px is not None and side > self.max_size_px:
                 break  # the scales fall: every later window is larger still
             if side < min_along_px or (window_px is not None and not window_px[0] <= side <= window_px[1]):
                 continue
-            level = (scale / factor, scale) if along_rows else (scale, scale / factor)
+            level = (scale / times, scale) if along_rows else (scale, scale / times)
             if min(math.ceil(height * level[0]), math.ceil(width * level[1])) >= PNET_CELL_PX:
                 levels.append(level)
         return levels
