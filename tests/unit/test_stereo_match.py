@@ -277,3 +277,17 @@ def test_continuations_from_the_step_1b_plane_points_equal_their_own_ray_plane_p
     monkeypatch.setattr(stripe_mod, "_own_run_continuations", both)
     triangulate_stripes(rig, curve_l, curve_r)
     assert len(calls) == 2 and sum(calls) >= 3  # both cameras looked, and the occluded side added points
+
+
+def test_nearest_distances_are_the_same_by_tree_and_by_all_pairs() -> None:
+    from station.measure.stereo_match import NEAREST_BRUTE_MAX, _nearest_px
+
+    rng = np.random.default_rng(7)
+    b = rng.random((1200, 2)) * 400.0
+    a = np.vstack([b[:300] + rng.normal(0.0, 0.3, (300, 2)), rng.random((800, 2)) * 400.0])
+    assert len(a) * len(b) > NEAREST_BRUTE_MAX  # the tree path
+    brute = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2).min(axis=1))
+    assert np.array_equal(_nearest_px(a, b), brute)
+    small = _nearest_px(a[:3], b[:5])  # the all-pairs path
+    assert np.array_equal(small, np.sqrt(((a[:3, None, :] - b[None, :5, :]) ** 2).sum(axis=2).min(axis=1)))
+    assert np.all(np.isinf(_nearest_px(a[:4], b[:0]))) and len(_nearest_px(a[:0], b)) == 0
