@@ -52,8 +52,8 @@ the usual squared crops:
   bead smaller than the min size (a 0.8 mm bead, 22 px) would otherwise be "no bead", and the min size is
   what keeps the first pass fast.
 
-Only images with no detection pay for it (a bead-free image about 6 ms more), so every detection of the
-first pass is unchanged.
+Only images with no detection, and a stripe, pay for it (a bead-free image about 6 ms more), so every
+detection of the first pass is unchanged.
 """
 
 from __future__ import annotations
@@ -723,7 +723,10 @@ class Cascade:
         integral = cv2.integral(image)  # shared: banded pyramid levels and the R-Net / O-Net crops
         boxes = self.stage2(image, self.stage1(image, band, integral, window_px), integral)
         boxes, points = self.stage3(image, boxes, integral)
-        if boxes.shape[0] == 0 and self.has_second_pass:  # nothing framed: smaller and wider windows
+        # nothing framed: smaller and wider windows, along the stripe (a frame without one, black or flat,
+        # has no bead for them to find, and would pay 75 ms for the whole image's scan)
+        stripe_seen = self.last_band is not None or not self.stripe_band
+        if boxes.shape[0] == 0 and self.has_second_pass and stripe_seen:
             found = self.stage1(image, self.last_band, integral, window_px, second=True)
             boxes, points = self.stage3(image, self.stage2(image, found, integral), integral)
         return self._final(boxes, self.refine_keypoints(image, boxes, points, integral))

@@ -101,3 +101,21 @@ def test_the_second_pass_levels_are_the_small_squares_then_the_wide_ones() -> No
     assert Cascade(min_size_px=15.0).detect(np.zeros((60, 80), np.uint8)) == []  # json's 20 > 15: no error
     with pytest.raises(InputError, match="fallback_min_size_px"):
         Cascade(fallback_min_size_px=5.0)
+
+
+def test_a_frame_without_a_stripe_gets_no_second_pass() -> None:
+    cascade = Cascade()
+    passes: list[bool] = []
+    first_stage = cascade.stage1
+
+    def spy(*args: object, second: bool = False, **kwargs: object) -> np.ndarray:
+        passes.append(second)
+        return first_stage(*args, second=second, **kwargs)  # type: ignore[arg-type]
+
+    cascade.stage1 = spy  # type: ignore[method-assign]
+    assert cascade.detect(np.zeros((1024, 1280), np.uint8)) == []  # black: no stripe, no bead
+    assert passes == [False]
+    pair = render_random_section(pair_seed(930000, 171), glue=None)
+    passes.clear()
+    assert len(cascade.detect(pair.right)) == 1  # a stripe with a flat bead: both passes
+    assert passes == [False, True]
