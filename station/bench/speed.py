@@ -169,6 +169,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
         "keypoint_passes": list(getattr(cascade, "keypoint_passes", ())),
         "wide_levels": list(getattr(cascade, "wide_levels", ())),
         "fallback_min_size_px": getattr(cascade, "fallback_min_size_px", None),
+        "skip_plain_stripe": bool(getattr(cascade, "skip_plain_stripe", False)),
     }
     return {
         "bench": "cascade",

@@ -49,6 +49,7 @@ def _cascade(args: argparse.Namespace) -> Cascade:
         keypoint_passes=passes,
         wide_levels=wide,
         fallback_min_size_px=args.fallback_min_size,
+        skip_plain_stripe=None if args.skip_plain_stripe is None else args.skip_plain_stripe == "on",
     )
 
 
@@ -121,6 +122,7 @@ def _eval(args: argparse.Namespace) -> int:
             "factor": cascade.factor,
             "wide_levels": list(cascade.wide_levels),
             "fallback_min_size_px": cascade.fallback_min_size_px,
+            "skip_plain_stripe": cascade.skip_plain_stripe,
             "match_iou": 0.5,
             **metrics,
         }
@@ -203,6 +205,14 @@ def _cascade_options(p: argparse.ArgumentParser) -> None:
         metavar="PX",
         help="where the first pass frames nothing, P-Net once more on square windows from PX up to the min "
         "size; 0: off (default: the models' cascade.json)",
+    )
+    p.add_argument(
+        "--skip-plain-stripe",
+        choices=("on", "off"),
+        default=None,
+        help="on: P-Net leaves out the windows that see only plain, straight substrate stripe (with the "
+        "stripe band); off: every window touching the stripe, as published (default: the models' "
+        "cascade.json)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON document")
 

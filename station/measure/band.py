@@ -152,3 +152,69 @@ def _block_spans(
     height, width = image_hw
     col1 = np.minimum(col1, width - 1)
     return np.column_stack([col0, col1, top, np.minimum(height - 1, bottom + 1)]).astype(np.int64)
+
+
+PLAIN_MIN_BLOCKS = 8  # fewer stripe blocks than this: no line to judge them by, none is plain
+PLAIN_FIT_LINES = 16  # candidate lines per spacing (block pairs half and a quarter of the stripe apart)
+
+
+def plain_blocks(
+    blocks: NDArray[np.int64], centre_tol_px: float = 1.0, span_tol_px: float = 2.0
+) -> NDArray[np.bool_]:
+    """Which stripe blocks (``StripeBand.blocks``) are plain substrate: on the stripe's straight line and
+    no thicker than its typical block, with a plain block on either side (a block next to a gap or to a
+    block that is not plain is not plain).
+
+    Why: a bead lifts, bends, thickens or breaks the stripe (on every rendered bead at least one block in
+    its box is off the line by more than a pixel, thicker by more than 2 px, or missing), so a P-Net window
+    that sees only plain blocks sees bare substrate. The line is the best of a few block-pair lines (most
+    blocks within ``centre_tol_px``: a bead covering up to a third of the stripe does not move it), refit
+    by least squares on its inliers. A curved, stepped or noisy stripe has few plain blocks: nothing is
+    then skipped, only nothing gained.
+    """
+    n = int(blocks.shape[0])
+    if n < PLAIN_MIN_BLOCKS:
+        return np.zeros(n, dtype=bool)
+    f = blocks.astype(np.float64)
+    x = 0.5 * (f[:, 0] + f[:, 1])
+    y = 0.5 * (f[:, 2] + f[:, 3])
+    i = np.concatenate(
+        [(np.arange(PLAIN_FIT_LINES) * (n - a - 1)) // (PLAIN_FIT_LINES - 1) for a in (n // 2, n // 4)]
+    )
+    j = i + np.repeat([n // 2, n // 4], PLAIN_FIT_LINES)
+    slope = (y[j] - y[i]) / (x[j] - x[i])
+    near = np.abs(y - (y[i, None] + slope[:, None] * (x - x[i, None]))) <= centre_tol_px
+    inliers = near[int(np.argmax(near.sum(axis=1)))]
+    xs, ys = x[inliers], y[inliers]
+    xm, ym = float(xs.mean()), float(ys.mean())
+    slope_fit = float(((xs - xm) * (ys - ym)).sum() / max(((xs - xm) ** 2).sum(), 1e-12))
+    span = f[:, 3] - f[:, 2]
+    plain = np.abs(y - ym - slope_fit * (x - xm)) <= centre_tol_px
+    plain &= span <= np.partition(span, n // 2)[n // 2] + span_tol_px
+    # a neighbour that is missing (a gap) or not plain makes a block not plain
+    step = np.diff(blocks[:, 0] // BLOCK_PX) == 1
+    both = plain.copy()
+    both[1:] &= plain[:-1] & step
+    both[:-1] &= plain[1:] & step
+    both[0] = both[-1] = False
+    return both
+
+
+def busy_columns(band: StripeBand, plain: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """The column intervals (K x 2, source px, inclusive) of the band that are not plain substrate: its
+    blocks that are not plain, and the gaps where no block is."""
+    blocks = band.blocks
+    assert blocks is not None and plain.shape[0] == blocks.shape[0]
+    edges = [band.col0]  # alternating starts and ends of the busy runs
+    inside = True  # busy from the band's first column until a plain block starts
+    for c0, flat in zip(blocks[:, 0].tolist(), plain.tolist(), strict=True):
+        if flat and inside:
+            edges.append(c0 - 1)
+            inside = False
+        elif not flat and not inside:
+            edges.append(c0)
+            inside = True
+    if inside:
+        edges.append(band.col1)
+    spans = np.array(edges, dtype=np.int64).reshape(-1, 2)
+    return spans[spans[:, 1] >= spans[:, 0]]

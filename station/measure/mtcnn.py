@@ -54,6 +54,14 @@ the usual squared crops:
 
 Only images with no detection, and a stripe, pay for it (a bead-free image about 6 ms more), so every
 detection of the first pass is unchanged.
+
+Not the published cascade, though it finds the same: ``skip_plain_stripe`` (``cascade.json``; off by
+default, and only with the stripe band). The first pass's large levels leave out the windows that see only
+plain substrate: stripe blocks on the stripe's straight line, no thicker than its typical block, with no gap
+(``plain_blocks``, ``busy_columns`` in band.py; ``busy_tiles``). Why: a bead lifts, bends, thickens or
+breaks the stripe, so such a window cannot frame one, and it is most of every level. On the five evaluation
+sets (2,800 images) every detection, box and key point is the same with and without it, while P-Net hands
+R-Net a third fewer candidates.
 """
 
 from __future__ import annotations
@@ -70,12 +78,13 @@ import numpy as np
 import onnxruntime as ort
 
 from station.errors import ErrorCode, InputError, StationError
-from station.measure.band import BandSettings, StripeBand, find_stripe_band
+from station.measure.band import BandSettings, StripeBand, busy_columns, find_stripe_band, plain_blocks
 from station.measure.lnet import LNET_FILE, KeypointNet
 from station.measure.mtcnn_boxes import (
     PNET_CELL_PX,
     area_level,
     band_tiles,
+    busy_tiles,
     cell_boxes,
     cells_to_level_span,
     crop_patches,
@@ -147,6 +156,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
         "keypoint_passes": [],
         "wide_levels": [],
         "fallback_min_size_px": None,
+        "skip_plain_stripe": False,
         "measurement": {},
     }
     path = model_dir / SETTINGS_FILE
@@ -168,6 +178,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             "keypoint_passes",
             "wide_levels",
             "fallback_min_size_px",
+            "skip_plain_stripe",
             "measurement",
         )
         settings.update({k: doc[k] for k in keys if k in doc})
@@ -305,6 +316,7 @@ class Cascade:
         keypoint_passes: Sequence[float] | None = None,
         wide_levels: Sequence[float] | None = None,
         fallback_min_size_px: float | None = None,
+        skip_plain_stripe: bool | None = None,
     ) -> None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         defaults = read_settings(folder)
@@ -322,6 +334,9 @@ class Cascade:
         fallback_min = (
             defaults["fallback_min_size_px"] if fallback_min_size_px is None else fallback_min_size_px
         )
+        skip_plain = defaults["skip_plain_stripe"] if skip_plain_stripe is None else skip_plain_stripe
+        if not isinstance(skip_plain, bool):
+            raise InputError(f"skip_plain_stripe must be true or false, got {skip_plain!r}")
         if not all(isinstance(v, int | float) and 0.05 <= float(v) <= 1.0 for v in passes):
             raise InputError(f"keypoint_passes must be shares of the box side in [0.05, 1], got {passes}")
         if kp_margin is not None and not 0.0 <= float(kp_margin) <= 50.0:
@@ -370,6 +385,8 @@ class Cascade:
         # ... and the square windows from this size up to under min_size_px (None: none)
         self.fallback_min_size_px = float(fallback_min) if fallback_min else None
         self.band_settings = BandSettings()
+        # with the stripe band: P-Net leaves out the windows that see only plain, straight substrate stripe
+        self.skip_plain_stripe = skip_plain and stripe_band
         t1 = self.thresholds[0]
         self._logit_cut = math.log(t1 / (1.0 - t1)) - LOGIT_MARGIN if 0.0 < t1 < 1.0 else -math.inf
         self.last_band: StripeBand | None = None  # the band the last stage1 used (None: whole image)
@@ -452,6 +469,10 @@ class Cascade:
         # P-Net on every tile of every level first, keeping the cells that can pass the threshold, so that
         # one Softmax run gives all their probabilities (merged heads: P-Net returns logits)
         tiles: list[tuple[int, tuple[float, float], _Cells]] = []
+        busy = None
+        if self.skip_plain_stripe and not second and band is not None and band.blocks is not None:
+            plain = plain_blocks(band.blocks)
+            busy = busy_columns(band, plain) if plain.any() else None
         for k, (sy, sx) in enumerate(self._levels(height, width, band, window_px, second)):
             hs, ws = math.ceil(height * sy), math.ceil(width * sx)
             if band is None or integral is None:
@@ -459,7 +480,10 @@ class Cascade:
                 tiles.append((k, (sy, sx), self._pnet_cells(level, 0, 0)))
                 continue
             margin = self.band_margin * PNET_CELL_PX / max(sy, sx)
-            for r_cells, c_cells in band_tiles(band, (height, width), (hs, ws), margin):
+            few = None if busy is None else busy_tiles(band, busy, (height, width), (hs, ws), margin)
+            for r_cells, c_cells in (
+                few if few is not None else band_tiles(band, (height, width), (hs, ws), margin)
+            ):
                 rows = cells_to_level_span(*r_cells, hs)
                 cols = cells_to_level_span(*c_cells, ws)
                 level = area_level(integral, (hs, ws), rows, cols)

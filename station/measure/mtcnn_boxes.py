@@ -321,15 +321,73 @@ def band_tiles(
     return _merge_tiles(spans, k0.tolist(), k1.tolist())
 
 
+BUSY_MIN_LEVEL_PX = 8 * TILE_OVERHEAD_PX  # smaller band rectangles are scanned whole
+
+
+def busy_tiles(
+    band: StripeBand,
+    busy_px: np.ndarray,
+    image_hw: tuple[int, int],
+    level_hw: tuple[int, int],
+    margin_px: float,
+) -> list[tuple[tuple[int, int], tuple[int, int]]] | None:
+    """The tiles of one level whose windows reach a busy stripe column (``busy_px``, K x 2 source columns,
+    :func:`station.measure.band.busy_columns`), or None where they would not cost less than
+    :func:`band_tiles`' tiles.
+
+    Each busy interval gets the cell columns whose windows touch it and the rows of the cells whose windows
+    touch the stripe blocks those columns reach; intervals closer than a run's overhead are one tile.
+    """
+    (height, width), (hs, ws) = image_hw, level_hw
+    blocks = band.blocks
+    r_cells = band_cells(band.row0, band.row1, height, hs, margin_px)
+    c_cells = band_cells(band.col0, band.col1, width, ws, margin_px)
+    if blocks is None or r_cells is None or c_cells is None:
+        return None
+    if _tile_cost(*r_cells, *c_cells) < BUSY_MIN_LEVEL_PX:
+        return None  # a small level: leaving columns out would not pay for the planning
+    step = width / ws
+    f = busy_px.astype(np.float64)
+    first, last = _cell_ranges(f[:, 0], f[:, 1], width, ws, margin_px)
+    r_first, r_last = _cell_ranges(
+        blocks[:, 2].astype(np.float64), blocks[:, 3].astype(np.float64), height, hs, margin_px
+    )
+    firsts = np.maximum(first, c_cells[0]).tolist()
+    lasts = np.minimum(last, c_cells[1]).tolist()
+    height_px = PNET_STRIDE_PX * (r_cells[1] - r_cells[0]) + PNET_CELL_PX
+    runs: list[list[int]] = []
+    for a, b in zip(firsts, lasts, strict=True):
+        if b < a:
+            continue
+        if runs and PNET_STRIDE_PX * (a - runs[-1][1]) * height_px < TILE_OVERHEAD_PX:
+            runs[-1][1] = max(runs[-1][1], b)
+        else:
+            runs.append([a, b])
+    col0s, col1s = blocks[:, 0], blocks[:, 1]
+    tiles = []
+    for a, b in runs:  # the blocks under these cells' windows give the rows
+        lo_px = PNET_STRIDE_PX * a * step - margin_px
+        hi_px = (PNET_STRIDE_PX * b + PNET_CELL_PX) * step + margin_px
+        i, j = int(np.searchsorted(col1s, lo_px, "left")), int(np.searchsorted(col0s, hi_px, "right"))
+        rows = (int(r_first[i:j].min()), int(r_last[i:j].max())) if j > i else r_cells
+        tiles.append((rows, (a, b)))
+    default = band_tiles(band, image_hw, level_hw, margin_px)
+    if sum(_tile_cost(*r, *c) for r, c in tiles) >= sum(_tile_cost(*r, *c) for r, c in default):
+        return None
+    return tiles
+
+
+def _tile_cost(r0: int, r1: int, c0: int, c1: int) -> int:
+    """Level pixels P-Net reads for cells r0..r1 x c0..c1, plus the overhead of a run."""
+    return (PNET_STRIDE_PX * (r1 - r0) + PNET_CELL_PX) * (
+        PNET_STRIDE_PX * (c1 - c0) + PNET_CELL_PX
+    ) + TILE_OVERHEAD_PX
+
+
 def _merge_tiles(
     spans: list[tuple[int, int] | None], k0: list[int], k1: list[int]
 ) -> list[tuple[tuple[int, int], tuple[int, int]]]:
     """Chunks (rows spans[i], cell columns k0[i]..k1[i]) merged left to right while that is cheaper."""
-
-    def cost(r0: int, r1: int, c0: int, c1: int) -> int:  # level pixels P-Net reads, plus the run overhead
-        return (PNET_STRIDE_PX * (r1 - r0) + PNET_CELL_PX) * (
-            PNET_STRIDE_PX * (c1 - c0) + PNET_CELL_PX
-        ) + TILE_OVERHEAD_PX
 
     tiles: list[tuple[int, int, int, int]] = []
     for span, c0, c1 in zip(spans, k0, k1, strict=True):
@@ -338,7 +396,7 @@ def _merge_tiles(
         if tiles:
             p0, p1, q0, q1 = tiles[-1]
             m0, m1 = min(p0, r0), max(p1, r1)
-            if cost(m0, m1, q0, c1) <= cost(p0, p1, q0, q1) + cost(r0, r1, c0, c1):
+            if _tile_cost(m0, m1, q0, c1) <= _tile_cost(p0, p1, q0, q1) + _tile_cost(r0, r1, c0, c1):
                 tiles[-1] = (m0, m1, q0, c1)
                 continue
         tiles.append((r0, r1, c0, c1))

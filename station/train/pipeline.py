@@ -404,6 +404,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             # the second pass where nothing is framed: flat beads and beads under the min size
             "wide_levels": list(SECOND_PASS_WIDE_LEVELS),
             "fallback_min_size_px": SECOND_PASS_MIN_SIZE_PX,
+            "skip_plain_stripe": True,  # no window that sees only plain substrate (same detections, faster)
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

@@ -156,6 +156,20 @@ def test_eval_reports_recall_precision_per_point_errors_and_time(
     assert "2 images (1 pairs" in out and "recall" in out and "median" in out
 
 
+def test_eval_echoes_the_plain_stripe_skip_and_finds_the_same_without_it(
+    rendered: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    on = _run_json(["mtcnn", "eval", "--data", str(rendered), "--json"], capsys)
+    args = ["mtcnn", "eval", "--data", str(rendered), "--skip-plain-stripe", "off", "--json"]
+    off = _run_json(args, capsys)
+    assert on["skip_plain_stripe"] is True and off["skip_plain_stripe"] is False
+    for key in ("beads", "detections", "recall", "precision", "keypoint_error_px"):
+        assert on[key] == off[key]
+    with pytest.raises(SystemExit) as exit_info:
+        main(["mtcnn", "eval", "--data", str(rendered), "--skip-plain-stripe", "maybe"])
+    assert exit_info.value.code == 2 and "--skip-plain-stripe" in capsys.readouterr().err
+
+
 def test_unreadable_or_missing_image_is_an_input_error_naming_the_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
