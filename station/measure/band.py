@@ -89,6 +89,18 @@ def _group_any(above: NDArray[np.bool_]) -> NDArray[np.bool_]:
     return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
 
+def stripe_can_stand_out(image: NDArray[np.uint8], settings: BandSettings | None = None) -> bool:
+    """Whether any pixel could be a stripe pixel: the noise floor lies below full scale.
+
+    Why: a frame of noise (a failing sensor or cable) or a saturated one has no stripe to find, and
+    telling it from a dim stripe (which the cascade then looks for in the whole image, 40-110 ms) costs a
+    sparse histogram instead of a whole-image scan that takes 0.2-1.2 s on such frames.
+    """
+    cfg = settings or BandSettings()
+    median, sigma = noise_floor(image, cfg)
+    return median + max(cfg.sigma_k * sigma, cfg.min_contrast_grey) < 255.0
+
+
 def find_stripe_band(image: NDArray[np.uint8], settings: BandSettings | None = None) -> StripeBand | None:
     """The stripe's row and column span, or None when no stripe is found (empty, dark, flat or noise)."""
     cfg = settings or BandSettings()
@@ -98,7 +110,7 @@ def find_stripe_band(image: NDArray[np.uint8], settings: BandSettings | None = N
     median, sigma = noise_floor(image, cfg)
     threshold = median + max(cfg.sigma_k * sigma, cfg.min_contrast_grey)
     if threshold >= 255.0:
-        return None  # a saturated or very noisy frame: nothing can stand out as a stripe
+        return None  # a saturated or very noisy frame: nothing can stand out (stripe_can_stand_out)
     # x > t is x > floor(t) for integer x: a uint8 comparison, 10x cheaper than numpy's float one
     grouped = _group_any(image > np.uint8(max(0, math.floor(threshold))))
     mask = grouped[:-1] & grouped[1:]  # two rows in a row: speckle is one pixel tall

@@ -20,7 +20,9 @@ Speed (the same detections, faster):
   laser-stripe pixels, so each pyramid level is resampled and scanned by P-Net only on the cells whose
   windows can touch the stripe's span (band.py) widened by ``band_margin`` window sides. The scales, the
   cells' values (an even start and an even interior length keep the stride-2 grid and the ceil-mode pooling
-  exact) and the boxes are those of the whole image; no stripe found: the whole image is scanned.
+  exact) and the boxes are those of the whole image; no stripe found: the whole image is scanned (a dim
+  stripe the band finder misses is still found so), but not a frame of noise or saturation, where no pixel
+  can stand out as a stripe (``stripe_can_stand_out``: 0.2-1.2 s of scan saved on such a frame).
   :meth:`Cascade.detect_in` restricts the scan to a region the same way (the stereo search).
 - Per-column tiles (``band_tiles``): the band also records the stripe's rows per 16-column block, so each
   level is scanned as a staircase of column tiles, each with the rows its own columns' windows need (every
@@ -78,7 +80,14 @@ import numpy as np
 import onnxruntime as ort
 
 from station.errors import ErrorCode, InputError, StationError
-from station.measure.band import BandSettings, StripeBand, busy_columns, find_stripe_band, plain_blocks
+from station.measure.band import (
+    BandSettings,
+    StripeBand,
+    busy_columns,
+    find_stripe_band,
+    plain_blocks,
+    stripe_can_stand_out,
+)
 from station.measure.lnet import LNET_FILE, KeypointNet
 from station.measure.mtcnn_boxes import (
     PNET_CELL_PX,
@@ -441,6 +450,10 @@ class Cascade:
         grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         return find_stripe_band(np.asarray(grey, dtype=np.uint8), self.band_settings)
 
+    def _can_hold_stripe(self, image: np.ndarray) -> bool:
+        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        return stripe_can_stand_out(np.asarray(grey, dtype=np.uint8), self.band_settings)
+
     def stage1(
         self,
         image: np.ndarray,
@@ -452,7 +465,8 @@ class Cascade:
         """P-Net over the pyramid -> calibrated, squared, fixed boxes (N x 5: x1 y1 x2 y2 score, 1-based).
 
         With ``stripe_band`` on, each level is resampled and scanned only where a window can touch the
-        stripe (``band``: True finds it here, a StripeBand is used as given, None scans the whole image).
+        stripe (``band``: True finds it here, a StripeBand is used as given, None scans the whole image;
+        True on a frame of noise or saturation, where no stripe can stand out, scans nothing).
         The pyramid scales, the cells' values and the box arithmetic are those of the whole image.
         ``integral``: ``cv2.integral(image)`` if the caller has it. ``window_px`` (smallest, largest): scan
         only the levels whose P-Net window side lies in that range (a bead whose size is already known).
@@ -460,6 +474,9 @@ class Cascade:
         """
         if band is True:
             band = self.find_band(image)
+            if band is None and self.stripe_band and image.shape[0] >= 2 and not self._can_hold_stripe(image):
+                self.last_band = None
+                return np.zeros((0, 5))  # noise or saturation: no stripe, so no bead to scan for
         elif band is False:
             band = None
         self.last_band = band

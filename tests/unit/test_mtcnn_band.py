@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from simulators.optics import render_random_section
+from simulators.optics import SectionConfig, pair_seed, render_random_section
 from station.measure import mtcnn_boxes
 from station.measure.band import StripeBand, find_stripe_band
 from station.measure.mtcnn import Cascade, default_model_dir, read_settings
@@ -29,6 +29,7 @@ from station.measure.mtcnn_boxes import (
     pnet_map_size,
     pyramid_scales,
 )
+from station.train.samples import iou
 
 RNG = np.random.default_rng(42)
 
@@ -149,6 +150,32 @@ def test_no_stripe_scans_the_whole_image() -> None:
     cascade.detect(_stripe_image(1024, 1280))
     assert cascade.last_band is not None
     assert cascade.detect(np.zeros((1, 40), np.uint8)) == []  # too small for a band or a pyramid
+
+
+def test_a_frame_of_noise_or_saturation_is_not_scanned_but_a_dim_stripe_is() -> None:
+    cascade = Cascade(stripe_band=True)
+    runs: list[tuple[int, int]] = []
+    scan = cascade._pnet_cells
+
+    def spy(level: np.ndarray, r: int, c: int) -> object:
+        runs.append(level.shape[:2])
+        return scan(level, r, c)
+
+    cascade._pnet_cells = spy  # type: ignore[method-assign]
+    rng = np.random.default_rng(4)
+    noise = rng.integers(0, 256, (1024, 1280), dtype=np.uint8)  # a failing sensor: 1.2 s of scan before
+    grey_noise = np.clip(rng.normal(128, 40, (1024, 1280)), 0, 255).astype(np.uint8)
+    for frame in (noise, grey_noise, np.full((1024, 1280), 255, np.uint8)):
+        assert cascade.detect(frame) == [] and runs == [] and cascade.last_band is None
+    # a stripe 17 grey over the background (a tenth of the laser): the band finder misses it, the
+    # whole-image scan finds the bead, as before
+    pair = render_random_section(pair_seed(777, 0), glue="white", bead_present=True, config=SectionConfig())
+    background = float(np.median(pair.left))
+    dim = np.clip(background + (pair.left.astype(float) - background) * 0.07, 0, 255).astype(np.uint8)
+    assert cascade.find_band(dim) is None
+    found = cascade.detect(dim)
+    assert runs and len(found) == 1
+    assert iou(np.asarray(pair.truth["bbox_left_px"]), np.asarray([found[0].box_px]))[0] > 0.5
 
 
 # ----------------------------------------------------------------------- banded == whole image, renders
