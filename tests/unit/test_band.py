@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from station.measure.band import BLOCK_PX, BandSettings, StripeBand, find_stripe_band, noise_floor
+from station.measure.band import (
+    BLOCK_PX,
+    BandSettings,
+    StripeBand,
+    find_stripe_band,
+    noise_floor,
+    stripe_can_stand_out,
+)
 
 H, W = 256, 320
 
@@ -155,3 +162,14 @@ def test_blocks_of_a_broken_stripe_skip_the_gaps() -> None:
     assert not np.any((blocks[:, 0] >= 112) & (blocks[:, 1] <= 224))  # nothing lit in the gap
     left, right = blocks[blocks[:, 0] < 112], blocks[blocks[:, 0] >= 224]
     assert np.all(np.abs(left[:, 2:] - 50) <= 5) and np.all(np.abs(right[:, 2:] - 170) <= 5)
+
+
+def test_only_a_frame_whose_noise_floor_reaches_full_scale_cannot_hold_a_stripe() -> None:
+    rng = np.random.default_rng(12)
+    assert not stripe_can_stand_out(rng.integers(0, 256, (H, W), dtype=np.uint8))  # uniform noise
+    assert not stripe_can_stand_out(np.full((H, W), 255, np.uint8))  # saturated
+    assert not stripe_can_stand_out(np.clip(rng.normal(128, 40, (H, W)), 0, 255).astype(np.uint8))
+    assert stripe_can_stand_out(np.zeros((H, W), np.uint8))  # black: a stripe could show
+    dark_noise = np.clip(rng.normal(40, 15, (H, W)), 0, 255).astype(np.uint8)
+    assert stripe_can_stand_out(dark_noise)  # 40 + 8 x 15 = 160: a bright stripe would stand out
+    assert find_stripe_band(dark_noise) is None

@@ -27,6 +27,7 @@ def test_render_and_cascade_benches_time_real_work() -> None:
     assert cascade["wall"]["median_ms"] >= cascade["stages_wall"]["onet"]["median_ms"]
     assert cascade["machine"]["reference_ms"] > 0.0  # the host's speed beside the figures
     assert cascade["settings"]["wide_levels"] and cascade["settings"]["fallback_min_size_px"]
+    assert cascade["settings"]["skip_plain_stripe"] is True
 
 
 @pytest.mark.slow
