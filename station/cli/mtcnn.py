@@ -140,11 +140,13 @@ def _eval(args: argparse.Namespace) -> int:
             f"  {glue:<8s} {g['beads']:4d} beads   recall {_pct(g['recall'])}   "
             f"precision {_pct(g['precision'])}"
         )
-    print("key-point error before refinement (px):")
+    print("key-point error before refinement (px; along / across the true toe line D-E):")
     for name, stats in doc["keypoint_error_px"].items():
         print(
             f"  {name}  median {stats['median_px']:6.2f}   p95 {stats['p95_px']:6.2f}   "
-            f"max {stats['max_px']:6.2f}"
+            f"max {stats['max_px']:6.2f}   along {stats['along_median_px']:5.2f} / "
+            f"{stats['along_p95_px']:5.2f}   across {stats['across_median_px']:5.2f} / "
+            f"{stats['across_p95_px']:5.2f}"
         )
     wall, cpu = doc["time_per_image_ms"], doc["cpu_time_per_image_ms"]
     print(

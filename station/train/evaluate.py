@@ -129,7 +129,8 @@ def evaluate_cascade(
     items: Iterable[tuple[str, np.ndarray, Truth]],
     groups: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
-    """Recall, precision, per-point key-point error (median, p95, max in px) and time per image.
+    """Recall, precision, per-point key-point error (median, p95, max in px; median and p95 of its parts
+    along and across the true toe line D-E) and time per image.
 
     Time per image is wall time (``time_per_image_ms``) and process CPU time (``cpu_time_per_image_ms``,
     the fairer figure on a loaded machine) of ``cascade.detect`` alone, not of reading the files.
@@ -165,15 +166,19 @@ def evaluate_cascade(
             else:
                 n_hit += 1
                 if hit.keypoints_px is not None and truth.keypoints_px is not None:
-                    errors.append(np.linalg.norm(hit.keypoints_px - truth.keypoints_px, axis=1))
+                    errors.append(_point_errors(np.asarray(hit.keypoints_px), np.asarray(truth.keypoints_px)))
     per_point: dict[str, dict[str, float]] = {}
     if errors:
-        err = np.stack(errors)
+        err = np.stack(errors)  # items x points x (distance, along, across)
         for k, name in enumerate(POINT_NAMES):
             per_point[name] = {
-                "median_px": float(np.median(err[:, k])),
-                "p95_px": float(np.percentile(err[:, k], 95)),
-                "max_px": float(np.max(err[:, k])),
+                "median_px": float(np.median(err[:, k, 0])),
+                "p95_px": float(np.percentile(err[:, k, 0], 95)),
+                "max_px": float(np.max(err[:, k, 0])),
+                "along_median_px": float(np.nanmedian(err[:, k, 1])),
+                "along_p95_px": float(np.nanpercentile(err[:, k, 1], 95)),
+                "across_median_px": float(np.nanmedian(err[:, k, 2])),
+                "across_p95_px": float(np.nanpercentile(err[:, k, 2], 95)),
             }
     return {
         "images": len(times_s),
@@ -193,6 +198,23 @@ def evaluate_cascade(
             else {}
         ),
     }
+
+
+def _point_errors(found_px: np.ndarray, truth_px: np.ndarray) -> np.ndarray:
+    """Per key point: the distance to the truth, and its parts along and across the true toe line D-E.
+
+    Why: along the stripe is where a flat crown or a shallow tail leaves a point ill-defined; across it
+    (the bead's height direction in the image) is what the height is read from. NaN parts where D = E.
+    """
+    diff = found_px - truth_px
+    chord = truth_px[4] - truth_px[3]
+    length = float(np.hypot(*chord))
+    if length < 1e-9:
+        parts = np.full((len(diff), 2), np.nan)
+    else:
+        along = chord / length
+        parts = np.abs(np.column_stack([diff @ along, diff @ np.array([-along[1], along[0]])]))
+    return np.column_stack([np.hypot(diff[:, 0], diff[:, 1]), parts])
 
 
 def _group_figures(counts: dict[str, int]) -> dict[str, Any]:

@@ -145,6 +145,8 @@ def test_eval_reports_recall_precision_per_point_errors_and_time(
     assert sorted(doc["keypoint_error_px"]) == ["A", "B", "C", "D", "E"]
     for stats in doc["keypoint_error_px"].values():
         assert 0.0 <= stats["median_px"] <= stats["p95_px"] <= stats["max_px"]
+        for part in ("along", "across"):  # the parts of a distance are no larger than it
+            assert 0.0 <= stats[f"{part}_median_px"] <= stats[f"{part}_p95_px"] <= stats["max_px"]
     assert doc["time_per_image_ms"]["median"] > 0.0 and doc["cpu_time_per_image_ms"]["median"] > 0.0
     assert doc["thresholds"] == read_settings(default_model_dir())["thresholds"] and doc["match_iou"] == 0.5
     glues = {t["glue"] for t in truths.values() if t["bead_present"]}

@@ -51,6 +51,29 @@ def test_recall_precision_and_per_point_errors() -> None:
     assert doc["missed_count"] == 1 and "per_group" not in doc
 
 
+def test_point_errors_split_along_and_across_the_toe_line() -> None:
+    truth = Truth(
+        np.array([0.0, 0.0, 100.0, 20.0]), np.array([[50, 0], [10, 20], [90, 20], [0, 20], [100, 20]], float)
+    )
+    # A moved 3 px along the (horizontal) toe line and 0.5 px across it; D moved 4 px across
+    moved = truth.keypoints_px + np.array([[3.0, 0.5], [0, 0], [0, 0], [0, -4.0], [0, 0]])
+    found = Detection((0.0, 0.0, 100.0, 20.0), 0.9, moved)
+    doc = evaluate_cascade(cast(Cascade, _Scripted([[found]])), [("a", np.zeros((30, 110), np.uint8), truth)])
+    a, d = doc["keypoint_error_px"]["A"], doc["keypoint_error_px"]["D"]
+    assert a["along_median_px"] == pytest.approx(3.0) and a["across_median_px"] == pytest.approx(0.5)
+    assert a["median_px"] == pytest.approx(np.hypot(3.0, 0.5))
+    assert d["along_median_px"] == pytest.approx(0.0) and d["across_median_px"] == pytest.approx(4.0)
+    # a tilted toe line: the parts follow it
+    tilt = np.array([[0.8, -0.6], [0.6, 0.8]])  # rotation
+    truth_t = Truth(truth.box_px, truth.keypoints_px @ tilt.T)
+    found_t = Detection(found.box_px, 0.9, moved @ tilt.T)
+    doc = evaluate_cascade(
+        cast(Cascade, _Scripted([[found_t]])), [("b", np.zeros((30, 110), np.uint8), truth_t)]
+    )
+    assert doc["keypoint_error_px"]["A"]["along_median_px"] == pytest.approx(3.0)
+    assert doc["keypoint_error_px"]["A"]["across_median_px"] == pytest.approx(0.5)
+
+
 def test_per_group_recall_and_precision() -> None:
     truth = Truth(np.array([28.0, 20.0, 72.0, 28.0]), KP)
     good = Detection((28.0, 20.0, 72.0, 29.0), 0.99, KP)
