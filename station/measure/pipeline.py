@@ -105,6 +105,9 @@ class PipelineSettings:
     # ... and across it by this slope times the along widening: the flank of a bead the box cut short may
     # rise on beyond the box's side (a 14.3 mm bead's stripe left a 186 x 32 px box's ROI 1 mm before its toe)
     roi_retry_drift: float = 0.5
+    # a section reported as not measured for low confidence, whose ROI was not widened, is measured once
+    # more with the wider ROI and reported if that one is confident enough (2 of 10 such sections in 2,100)
+    roi_low_confidence_retry: bool = True
     # a detection scoring less is not used; at the measurement cascade's O-Net threshold (0.4) or under it,
     # since the cascade has decided. At 0.5 a 2.8 mm blue bead found at 0.44 in the left image was measured
     # one-sided and rejected; 0 of 200 bead-free pairs were measured at 0.4 (two images had a detection)
@@ -284,6 +287,13 @@ def _roi(
     return x1 - mx, y1 - my, x2 + mx, y2 + my
 
 
+def _fresh(result: SectionResult) -> SectionResult:
+    """A copy of a result so far (detections, refinement) to finish one way; the stage times stay shared."""
+    copy = replace(result, flags=list(result.flags), detections=dict(result.detections))
+    copy.timing_ms = result.timing_ms
+    return copy
+
+
 def _roi_trouble(section: Section) -> int:
     """What a wider ROI may cure: each side without substrate beside its toe (1), no bead in the profile (3:
     a section with a bead is better whatever its sides show)."""
@@ -453,16 +463,50 @@ class BeadMeasurer:
             boxes = (det_l.box_px, det_r.box_px)
             return self._profile(left, right, boxes, (axis_l, axis_r), kp_paper_mm, (along, drift), clock)
 
-        curve_l, curve_r, cloud, section = profile(cfg.roi_margin_along, 0.0)
-        if section is not None and cfg.roi_retry_along > 0 and _roi_trouble(section):
+        first = profile(cfg.roi_margin_along, 0.0)
+        widened = False
+        if first[3] is not None and cfg.roi_retry_along > 0 and _roi_trouble(first[3]):
             # A side without substrate next to its toe: a box short of the bead (one cascade box in ~700 came
             # 57 px short and put a toe 0.9 mm inside) cuts the stripe there; or no bead in the profile,
             # where a box framing a crown only (O-Net's box 8 px too low on a 10.5 mm bead) held nothing
             # but the crown's flat stripe. Once, with a wider ROI; kept if it sees more.
             wider = profile(cfg.roi_margin_along + cfg.roi_retry_along, cfg.roi_retry_drift)
-            if wider[3] is not None and _roi_trouble(wider[3]) < _roi_trouble(section):
-                curve_l, curve_r, cloud, section = wider
-                flags.append("roi_widened")
+            if wider[3] is not None and _roi_trouble(wider[3]) < _roi_trouble(first[3]):
+                first, widened = wider, True
+        # the paper's refined points (their pixels exist where their points do), for the fallback and checks
+        paper = (kp_paper_mm, *((pix_l, pix_r) if kp_paper_mm is not None else (None, None)), score)
+        out = self._ours(_fresh(result), first, [*flags, *(["roi_widened"] if widened else [])], paper, clock)
+        if (
+            not out.detected
+            and "low_confidence" in out.flags
+            and not widened
+            and cfg.roi_low_confidence_retry
+        ):
+            # A section too little agrees on to report: once more with the wider ROI, kept only if that one
+            # is reported. A box ending short of a long dim flank leaves the toe on the flank, near the ROI's
+            # end, with a substrate side that is still "visible" (a black 11.0 mm bead read 9.31 mm at
+            # confidence 0.03; with the wider ROI 11.02 mm at 0.13).
+            wider = profile(cfg.roi_margin_along + cfg.roi_retry_along, cfg.roi_retry_drift)
+            if wider[3] is not None:
+                alt = self._ours(_fresh(result), wider, [*flags, "roi_widened"], paper, clock)
+                if alt.detected:
+                    return alt
+        return out
+
+    def _ours(
+        self,
+        result: SectionResult,
+        found: tuple[StripeCurve, StripeCurve, StripeCloud, Section | None],
+        flags: list[str],
+        paper: tuple[FloatArray | None, FloatArray | None, FloatArray | None, float],
+        clock: _Clock,
+    ) -> SectionResult:
+        """``ours`` from the stripe inside the detected regions (``found``: the two curves, their cloud and
+        the section); ``paper``: the paper's refined points (mm, left px, right px) and the detection score,
+        for the fallback and the checks."""
+        cfg = self.settings
+        curve_l, curve_r, cloud, section = found
+        kp_paper_mm, pix_l, pix_r, score = paper
         # each a median or mean over the centres: taken once, for the flags and the quality
         contrast = min(curve_l.median_contrast, curve_r.median_contrast)
         flags += self._stripe_flags(curve_l, curve_r, contrast)
@@ -485,16 +529,17 @@ class BeadMeasurer:
             # the stripe did not show read 1.06 mm high): reported as not measured, its values kept under
             # detections["rejected"]
             trust = 0.0 if {"lr_disagreement", "keypoint_off_stripe"} & set(flags) else 1.0
+            assert pix_l is not None and pix_r is not None
             return self._finish(result, kp_paper_mm, pix_l, pix_r, None, flags, 0.5 * score, clock, trust)
         flags += section.flags
         flags += self._coverage_flags(cloud)
         kp_mm = section.keypoints_mm
-        pix_l, pix_r = project_px(self.rig, kp_mm)
+        px_l, px_r = project_px(self.rig, kp_mm)
         quality = self._quality(section, cloud, contrast)
         if kp_paper_mm is not None and self._below_detection(kp_mm, kp_paper_mm):
             flags.append("profile_below_detection")
             quality = 0.0  # reported as not measured, its values kept under detections["rejected"]
-        return self._finish(result, kp_mm, pix_l, pix_r, section, flags, score, clock, quality)
+        return self._finish(result, kp_mm, px_l, px_r, section, flags, score, clock, quality)
 
     # ---------------------------------------------------------------------------------------- pieces
 

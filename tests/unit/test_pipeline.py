@@ -359,9 +359,15 @@ def test_a_fallback_on_disagreeing_detections_is_not_measured() -> None:
         render_pair_at(world, cam2base, rig, np.random.default_rng([3453286611, k + 1]), effects=cfg.effects)
         for k in range(3)
     ]
-    bad = BeadMeasurer(pairs[2].stereo, Replayed()).measure(pairs[2].left, pairs[2].right)
+    once = PipelineSettings(roi_low_confidence_retry=False)
+    bad = BeadMeasurer(pairs[2].stereo, Replayed(), once).measure(pairs[2].left, pairs[2].right)
     assert not bad.detected and {"fallback_refined", "lr_disagreement", "low_confidence"} <= set(bad.flags)
     assert abs(bad.detections["rejected"]["width_mm"] - pairs[2].truth["width_mm"]) > 1.0
+    # the low-confidence second chance: the wider ROI holds the bead zone, and the stripe measures it
+    again = BeadMeasurer(pairs[2].stereo, Replayed()).measure(pairs[2].left, pairs[2].right)
+    assert again.detected and {"roi_widened", "lr_disagreement"} <= set(again.flags)
+    assert "fallback_refined" not in again.flags
+    assert again.width_mm is not None and abs(again.width_mm - pairs[2].truth["width_mm"]) < 0.1
     for pair in pairs:
         res = BeadMeasurer(pair.stereo, cascade).measure(pair.left, pair.right)
         assert res.detected and abs(res.width_mm - pair.truth["width_mm"]) < 0.1
@@ -562,3 +568,24 @@ def test_an_opencv_refusal_inside_the_measurement_is_a_failed_result(pairs, monk
     res = BeadMeasurer(pair.stereo, primed(pair)).measure(pair.left, pair.right)
     assert not res.detected and res.flags == ["measurement_failed"]
     assert "remap" in res.detections["error"]
+
+
+def test_a_low_confidence_section_gets_one_more_look_with_the_wider_roi() -> None:
+    """Bench seed 20261215, section 59: a black 11.0 x 1.76 mm bead. Both boxes end short of its long dim
+    left flank, so the toe sat on the flank near the ROI's end and the section read 9.31 mm at confidence
+    0.03 (not measured). Once more with the wider ROI it reads within 0.1 mm, confidently enough."""
+    from simulators.optics import SectionConfig, pair_seed, render_random_section
+    from station.measure.mtcnn import measurement_cascade
+
+    pair = render_random_section(
+        pair_seed(20261215, 59), glue="black", bead_present=True, config=SectionConfig()
+    )
+    cascade = measurement_cascade()
+    off = BeadMeasurer(pair.stereo, cascade, PipelineSettings(roi_low_confidence_retry=False))
+    first = off.measure(pair.left, pair.right)
+    assert not first.detected and "low_confidence" in first.flags and "roi_widened" not in first.flags
+    assert first.detections["rejected"]["width_mm"] < pair.truth["width_mm"] - 1.0
+    again = BeadMeasurer(pair.stereo, cascade).measure(pair.left, pair.right)
+    assert again.detected and "roi_widened" in again.flags and again.confidence >= 0.05
+    assert again.width_mm is not None and abs(again.width_mm - pair.truth["width_mm"]) < 0.1
+    assert again.height_mm is not None and abs(again.height_mm - pair.truth["height_mm"]) < 0.05
