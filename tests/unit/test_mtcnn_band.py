@@ -167,7 +167,7 @@ def test_a_frame_of_noise_or_saturation_is_not_scanned_but_a_dim_stripe_is() -> 
     grey_noise = np.clip(rng.normal(128, 40, (1024, 1280)), 0, 255).astype(np.uint8)
     for frame in (noise, grey_noise, np.full((1024, 1280), 255, np.uint8)):
         assert cascade.detect(frame) == [] and runs == [] and cascade.last_band is None
-    # a stripe 17 grey over the background (a tenth of the laser): the band finder misses it, the
+    # a stripe 17 grey over the background (7 % of the laser): the band finder misses it, the
     # whole-image scan finds the bead, as before
     pair = render_random_section(pair_seed(777, 0), glue="white", bead_present=True, config=SectionConfig())
     background = float(np.median(pair.left))
