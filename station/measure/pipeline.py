@@ -106,7 +106,8 @@ class PipelineSettings:
     # rise on beyond the box's side (a 14.3 mm bead's stripe left a 186 x 32 px box's ROI 1 mm before its toe)
     roi_retry_drift: float = 0.5
     # a section reported as not measured for low confidence, whose ROI was not widened, is measured once
-    # more with the wider ROI and reported if that one is confident enough (2 of 10 such sections in 2,100)
+    # more with the wider ROI and reported if that one is confident enough (3 of the 10 such sections in
+    # 2,100 bench and tuning sections, then 0.02-0.06 mm off; no other section changed)
     roi_low_confidence_retry: bool = True
     # a detection scoring less is not used; at the measurement cascade's O-Net threshold (0.4) or under it,
     # since the cascade has decided. At 0.5 a 2.8 mm blue bead found at 0.44 in the left image was measured
@@ -289,9 +290,7 @@ def _roi(
 
 def _fresh(result: SectionResult) -> SectionResult:
     """A copy of a result so far (detections, refinement) to finish one way; the stage times stay shared."""
-    copy = replace(result, flags=list(result.flags), detections=dict(result.detections))
-    copy.timing_ms = result.timing_ms
-    return copy
+    return replace(result, flags=list(result.flags), detections=dict(result.detections))
 
 
 def _roi_trouble(section: Section) -> int:
@@ -464,6 +463,7 @@ class BeadMeasurer:
             return self._profile(left, right, boxes, (axis_l, axis_r), kp_paper_mm, (along, drift), clock)
 
         first = profile(cfg.roi_margin_along, 0.0)
+        wider = None
         widened = False
         if first[3] is not None and cfg.roi_retry_along > 0 and _roi_trouble(first[3]):
             # A side without substrate next to its toe: a box short of the bead (one cascade box in ~700 came
@@ -481,12 +481,14 @@ class BeadMeasurer:
             and "low_confidence" in out.flags
             and not widened
             and cfg.roi_low_confidence_retry
+            and cfg.roi_retry_along > 0
         ):
             # A section too little agrees on to report: once more with the wider ROI, kept only if that one
             # is reported. A box ending short of a long dim flank leaves the toe on the flank, near the ROI's
             # end, with a substrate side that is still "visible" (a black 11.0 mm bead read 9.31 mm at
-            # confidence 0.03; with the wider ROI 11.02 mm at 0.13).
-            wider = profile(cfg.roi_margin_along + cfg.roi_retry_along, cfg.roi_retry_drift)
+            # confidence 0.03; with the wider ROI 11.03 mm at 0.15).
+            if wider is None:  # (the retry above may have made it already, and not kept it)
+                wider = profile(cfg.roi_margin_along + cfg.roi_retry_along, cfg.roi_retry_drift)
             if wider[3] is not None:
                 alt = self._ours(_fresh(result), wider, [*flags, "roi_widened"], paper, clock)
                 if alt.detected:
