@@ -497,10 +497,11 @@ class Cascade:
                 tiles.append((k, (sy, sx), self._pnet_cells(level, 0, 0)))
                 continue
             margin = self.band_margin * PNET_CELL_PX / max(sy, sx)
-            few = None if busy is None else busy_tiles(band, busy, (height, width), (hs, ws), margin)
-            for r_cells, c_cells in (
-                few if few is not None else band_tiles(band, (height, width), (hs, ws), margin)
-            ):
+            if busy is None:
+                level_tiles = band_tiles(band, (height, width), (hs, ws), margin)
+            else:
+                level_tiles = busy_tiles(band, busy, (height, width), (hs, ws), margin)
+            for r_cells, c_cells in level_tiles:
                 rows = cells_to_level_span(*r_cells, hs)
                 cols = cells_to_level_span(*c_cells, ws)
                 level = area_level(integral, (hs, ws), rows, cols)

@@ -330,10 +330,9 @@ def busy_tiles(
     image_hw: tuple[int, int],
     level_hw: tuple[int, int],
     margin_px: float,
-) -> list[tuple[tuple[int, int], tuple[int, int]]] | None:
+) -> list[tuple[tuple[int, int], tuple[int, int]]]:
     """The tiles of one level whose windows reach a busy stripe column (``busy_px``, K x 2 source columns,
-    :func:`station.measure.band.busy_columns`), or None where they would not cost less than
-    :func:`band_tiles`' tiles.
+    :func:`station.measure.band.busy_columns`), or :func:`band_tiles`' tiles where those cost no more.
 
     Each busy interval gets the cell columns whose windows touch it and the rows of the cells whose windows
     touch the stripe blocks those columns reach; intervals closer than a run's overhead are one tile.
@@ -342,10 +341,11 @@ def busy_tiles(
     blocks = band.blocks
     r_cells = band_cells(band.row0, band.row1, height, hs, margin_px)
     c_cells = band_cells(band.col0, band.col1, width, ws, margin_px)
+    default = band_tiles(band, image_hw, level_hw, margin_px)
     if blocks is None or r_cells is None or c_cells is None:
-        return None
+        return default
     if _tile_cost(*r_cells, *c_cells) < BUSY_MIN_LEVEL_PX:
-        return None  # a small level: leaving columns out would not pay for the planning
+        return default  # a small level: leaving columns out would not pay for the planning
     step = width / ws
     f = busy_px.astype(np.float64)
     first, last = _cell_ranges(f[:, 0], f[:, 1], width, ws, margin_px)
@@ -371,9 +371,8 @@ def busy_tiles(
         i, j = int(np.searchsorted(col1s, lo_px, "left")), int(np.searchsorted(col0s, hi_px, "right"))
         rows = (int(r_first[i:j].min()), int(r_last[i:j].max())) if j > i else r_cells
         tiles.append((rows, (a, b)))
-    default = band_tiles(band, image_hw, level_hw, margin_px)
     if sum(_tile_cost(*r, *c) for r, c in tiles) >= sum(_tile_cost(*r, *c) for r, c in default):
-        return None
+        return default
     return tiles
 
 

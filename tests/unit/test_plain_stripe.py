@@ -102,8 +102,8 @@ def test_busy_tiles_hold_every_cell_whose_window_reaches_a_busy_column_once() ->
     for scale in pyramid_scales(H, W, 24.0, 0.709):
         hs, ws = math.ceil(H * scale), math.ceil(W * scale)
         tiles = busy_tiles(band, busy, (H, W), (hs, ws), 0.0)
-        if tiles is None:
-            continue
+        if tiles == band_tiles(band, (H, W), (hs, ws), 0.0):
+            continue  # a small level, or one where leaving columns out costs as much: the usual tiles
         used += 1
         count = np.zeros((pnet_map_size(hs), pnet_map_size(ws)), int)
         for (r0, r1), (c0, c1) in tiles:
