@@ -148,6 +148,12 @@ class Detection:
         return doc
 
 
+def _grey(image: np.ndarray) -> np.ndarray:
+    """A prepared image as uint8 grey (the stripe band works on grey)."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    return np.asarray(grey, dtype=np.uint8)
+
+
 def read_settings(model_dir: Path) -> dict[str, Any]:
     """Cascade defaults shipped beside the models (``cascade.json``), else the MATLAB demo's defaults.
 
@@ -447,12 +453,7 @@ class Cascade:
         """The laser stripe's span in a prepared image (None: no stripe found, or the option is off)."""
         if not self.stripe_band or image.shape[0] < 2:
             return None
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        return find_stripe_band(np.asarray(grey, dtype=np.uint8), self.band_settings)
-
-    def _can_hold_stripe(self, image: np.ndarray) -> bool:
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        return stripe_can_stand_out(np.asarray(grey, dtype=np.uint8), self.band_settings)
+        return find_stripe_band(_grey(image), self.band_settings)
 
     def stage1(
         self,
@@ -474,7 +475,8 @@ class Cascade:
         """
         if band is True:
             band = self.find_band(image)
-            if band is None and self.stripe_band and image.shape[0] >= 2 and not self._can_hold_stripe(image):
+            no_stripe = band is None and self.stripe_band and image.shape[0] >= 2
+            if no_stripe and not stripe_can_stand_out(_grey(image), self.band_settings):
                 self.last_band = None
                 return np.zeros((0, 5))  # noise or saturation: no stripe, so no bead to scan for
         elif band is False:
@@ -704,9 +706,7 @@ class Cascade:
             return []
         band = StripeBand(row0=y1, row1=y2, col0=x1, col1=x2, threshold_grey=0.0, groups_used=0)
         if self.stripe_band and y2 > y1:
-            grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-            crop = np.asarray(grey[y1 : y2 + 1, x1 : x2 + 1], dtype=np.uint8)
-            local = find_stripe_band(crop, self.band_settings)
+            local = find_stripe_band(_grey(image)[y1 : y2 + 1, x1 : x2 + 1], self.band_settings)
             if local is not None:
                 band = replace(
                     local,
@@ -737,8 +737,9 @@ class Cascade:
         x2, y2 = min(width - 1, math.ceil(region_px[2])), min(height - 1, math.ceil(region_px[3]))
         if x2 <= x1 or y2 <= y1 or not side_px >= PNET_CELL_PX:
             return []
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        band = find_stripe_band(np.ascontiguousarray(grey[y1 : y2 + 1, x1 : x2 + 1]), self.band_settings)
+        band = find_stripe_band(
+            np.ascontiguousarray(_grey(image)[y1 : y2 + 1, x1 : x2 + 1]), self.band_settings
+        )
         if band is None:
             return []
         cx = x1 + 0.5 * (band.col0 + band.col1) + 1.0  # MATLAB 1-based, as the stages compute
