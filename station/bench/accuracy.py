@@ -87,9 +87,11 @@ def make_detector(
     seed: int,
     stand_in: bool = False,
     keypoint_passes: Sequence[float] | None = None,
+    stripe_keypoints: bool | None = None,
 ) -> tuple[Any, str]:
     """The cascade from ``model_dir`` (or the shipped models) as the pipeline runs it
-    (``measurement_cascade``; ``keypoint_passes``: L-Net passes instead of none); without models, or
+    (``measurement_cascade``; ``keypoint_passes``: L-Net passes instead of none; ``stripe_keypoints``: the
+    key points from the stripe, stripe_keypoints.py); without models, or
     with ``stand_in``, the perturbed-truth stand-in (true key points + ``fallback_sigma_px`` noise).
 
     Returns (detector, description). The stand-in is said so in every output: its figures show the
@@ -105,11 +107,16 @@ def make_detector(
         )
     path = Path(model_dir) if model_dir else default_model_dir()
     if all((path / f"{n}.onnx").is_file() for n in ("pnet", "rnet", "onet")):
-        if keypoint_passes is None:
-            return measurement_cascade(path), f"mtcnn:{path}"
-        passes = tuple(keypoint_passes)
-        name = f"mtcnn:{path} (L-Net passes {list(passes)})"
-        return measurement_cascade(path, keypoint_passes=passes), name
+        options: dict[str, Any] = {}
+        notes = []
+        if keypoint_passes is not None:
+            options["keypoint_passes"] = tuple(keypoint_passes)
+            notes.append(f"L-Net passes {list(keypoint_passes)}")
+        if stripe_keypoints is not None:
+            options["stripe_keypoints"] = stripe_keypoints
+            notes.append(f"stripe key points {'on' if stripe_keypoints else 'off'}")
+        name = f"mtcnn:{path}" + (f" ({', '.join(notes)})" if notes else "")
+        return measurement_cascade(path, **options), name
     if model_dir:
         raise ConfigError(f"{path}: no pnet.onnx, rnet.onnx and onet.onnx there (the cascade's model folder)")
     from station.bench.synthetic import PerturbedTruthDetector
@@ -224,6 +231,7 @@ def run_accuracy(
     effects: dict[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
     keypoint_passes: Sequence[float] | None = None,
+    stripe_keypoints: bool | None = None,
 ) -> dict[str, Any]:
     """Render ``n`` sections (glues in turn), measure them with every method, and tabulate.
 
@@ -272,6 +280,7 @@ def run_accuracy(
         seed=seed,
         stand_in=stand_in,
         keypoint_passes=keypoint_passes,
+        stripe_keypoints=stripe_keypoints,
     )
     detector = MemoDetector(inner)
     samples: list[_Sample] = []

@@ -85,7 +85,9 @@ def bench_render(count: int, seed: int) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------- cascade
-def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[str, Any]:
+def bench_cascade(
+    count: int, seed: int, model_dir: str | None = None, stripe_keypoints: bool | None = None
+) -> dict[str, Any]:
     """The MTCNN cascade on both images of ``count`` rendered pairs: per image and per stage, one thread.
 
     ``wall`` / ``cpu``: ``Cascade.detect`` with the folder's settings, L-Net passes included (the
@@ -93,7 +95,8 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
     are timed as ``detect`` runs them (one integral image shared by the P-Net band levels and the
     R-Net / O-Net crops):
     ``prep`` = stripe band + integral image, ``pnet`` = stage 1 (pyramid, P-Net, NMS), ``rnet``, ``onet``,
-    ``lnet`` = the L-Net passes over O-Net's key points (0 without L-Net).
+    ``lnet`` = the L-Net passes over O-Net's key points (0 without L-Net), ``stripe`` = the key points
+    from the stripe (``stripe_keypoints``; 0 when off, the folder's default unless ``stripe_keypoints``).
     ``detect_in``: the right image searched only where the left detection can appear (pipeline.py's
     epipolar region of the left box), as the pipeline does for every pair with a left detection.
     ``detect_near``: R-Net / O-Net alone on squares of the left box's size there (``stereo_near``).
@@ -104,14 +107,14 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
     from station.measure.mtcnn import Cascade
 
     _one_core()
-    cascade = Cascade(model_dir)
+    cascade = Cascade(model_dir, stripe_keypoints=stripe_keypoints)
     pairs = [render_random_section(seed + i) for i in range(count)]
     images = [im for pair in pairs for im in (pair.left, pair.right)]
     cascade.detect(images[0])  # warm the sessions
     references_ms = [reference_ms()]  # the host's speed before and after the timed loop
     wall, cpu = [], []
-    stages: dict[str, list[float]] = {"pnet": [], "rnet": [], "onet": [], "lnet": []}
-    stages_cpu: dict[str, list[float]] = {"prep": [], "pnet": [], "rnet": [], "onet": [], "lnet": []}
+    stages: dict[str, list[float]] = {"pnet": [], "rnet": [], "onet": [], "lnet": [], "stripe": []}
+    stages_cpu: dict[str, list[float]] = {k: [] for k in ("prep", "pnet", "rnet", "onet", "lnet", "stripe")}
     candidates: dict[str, list[int]] = {"pnet": [], "rnet": []}
     for image in images:
         c0, t0 = time.process_time(), time.perf_counter()
@@ -129,13 +132,16 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
         c3, t3 = time.process_time(), time.perf_counter()
         b3, points = cascade.stage3(prepared, b2, integral)
         c4, t4 = time.process_time(), time.perf_counter()
-        cascade.refine_keypoints(prepared, b3, points, integral)
+        points = cascade.refine_keypoints(prepared, b3, points, integral)
         c5, t5 = time.process_time(), time.perf_counter()
+        cascade.from_stripe(prepared, cascade._final(b3, points))
+        c6, t6 = time.process_time(), time.perf_counter()
         for name, c_s, t_s in (
             ("pnet", c2 - c1, t2 - t1),
             ("rnet", c3 - c2, t3 - t2),
             ("onet", c4 - c3, t4 - t3),
             ("lnet", c5 - c4, t5 - t4),
+            ("stripe", c6 - c5, t6 - t5),
         ):
             stages[name].append(t_s)
             stages_cpu[name].append(c_s)
@@ -170,6 +176,7 @@ def bench_cascade(count: int, seed: int, model_dir: str | None = None) -> dict[s
         "wide_levels": list(getattr(cascade, "wide_levels", ())),
         "fallback_min_size_px": getattr(cascade, "fallback_min_size_px", None),
         "skip_plain_stripe": bool(getattr(cascade, "skip_plain_stripe", False)),
+        "stripe_keypoints": bool(getattr(cascade, "stripe_keypoints", False)),
     }
     return {
         "bench": "cascade",

@@ -34,6 +34,7 @@ def _accuracy(args: argparse.Namespace) -> int:
         effects=_effects(args.effects),
         progress=progress,
         keypoint_passes=args.keypoint_passes,
+        stripe_keypoints=None if args.stripe_keypoints is None else args.stripe_keypoints == "on",
     )
     if args.json:
         emit_json(doc)
@@ -66,7 +67,8 @@ def _speed(args: argparse.Namespace) -> int:
     if verb == "render":
         doc = speed.bench_render(args.count, args.seed)
     elif verb == "cascade":
-        doc = speed.bench_cascade(args.count, args.seed, args.models)
+        stripe = None if args.stripe_keypoints is None else args.stripe_keypoints == "on"
+        doc = speed.bench_cascade(args.count, args.seed, args.models, stripe)
     elif verb == "io":
         doc = {**speed.bench_serial(args.count), **{"bench": "io"}}
         trigger = speed.bench_trigger_to_pair(args.pairs, args.seed)
@@ -104,6 +106,12 @@ def _speed_parsers(verbs: argparse._SubParsersAction[argparse.ArgumentParser]) -
     cascade.add_argument("--count", type=int, default=20, help="rendered pairs (both images are timed)")
     cascade.add_argument("--seed", type=int, default=515151)
     cascade.add_argument("--models", default=None, help="model folder (default: the shipped models)")
+    cascade.add_argument(
+        "--stripe-keypoints",
+        choices=("on", "off"),
+        default=None,
+        help="key points from the stripe around each detection (default: the models' cascade.json)",
+    )
     io = verbs.add_parser(
         "io", help="serial round trip (pty, socket://) and trigger-to-frame-pair through the virtual camera"
     )
@@ -149,6 +157,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=None,
         help="run the cascade's L-Net passes (patch side / box side) as `station mtcnn` does; default: "
         "none, as the measurement pipeline runs it",
+    )
+    acc.add_argument(
+        "--stripe-keypoints",
+        choices=("on", "off"),
+        default=None,
+        help="on: the cascade's key points from the stripe around each detection (as `station mtcnn "
+        "--stripe-keypoints on`), so `refined` and `cascade` start from them; default: off, as the "
+        "measurement pipeline runs it",
     )
     acc.add_argument(
         "--stand-in",

@@ -50,6 +50,7 @@ def _cascade(args: argparse.Namespace) -> Cascade:
         wide_levels=wide,
         fallback_min_size_px=args.fallback_min_size,
         skip_plain_stripe=None if args.skip_plain_stripe is None else args.skip_plain_stripe == "on",
+        stripe_keypoints=None if args.stripe_keypoints is None else args.stripe_keypoints == "on",
     )
 
 
@@ -75,6 +76,8 @@ def _detect(args: argparse.Namespace) -> int:
         return 0
     height, width = image.shape[:2]
     points = f"L-Net passes {list(cascade.keypoint_passes)}" if cascade.lnet is not None else "O-Net points"
+    if cascade.stripe_keypoints:
+        points += ", then the stripe's"
     print(
         f"{len(detections)} detection(s) in {args.image} ({width} x {height} px, "
         f"{cascade.channels}-channel models in {cascade.model_dir}; {points})"
@@ -123,6 +126,7 @@ def _eval(args: argparse.Namespace) -> int:
             "wide_levels": list(cascade.wide_levels),
             "fallback_min_size_px": cascade.fallback_min_size_px,
             "skip_plain_stripe": cascade.skip_plain_stripe,
+            "stripe_keypoints": cascade.stripe_keypoints,
             "match_iou": 0.5,
             **metrics,
         }
@@ -140,14 +144,21 @@ def _eval(args: argparse.Namespace) -> int:
             f"  {glue:<8s} {g['beads']:4d} beads   recall {_pct(g['recall'])}   "
             f"precision {_pct(g['precision'])}"
         )
-    print("key-point error before refinement (px; along / across the true toe line D-E):")
-    for name, stats in doc["keypoint_error_px"].items():
-        print(
-            f"  {name}  median {stats['median_px']:6.2f}   p95 {stats['p95_px']:6.2f}   "
-            f"max {stats['max_px']:6.2f}   along {stats['along_median_px']:5.2f} / "
-            f"{stats['along_p95_px']:5.2f}   across {stats['across_median_px']:5.2f} / "
-            f"{stats['across_p95_px']:5.2f}"
-        )
+    tables = [("key-point error before refinement", doc["keypoint_error_px"])]
+    if cascade.stripe_keypoints:
+        tables = [
+            ("key-point error before refinement, from the stripe", doc["keypoint_error_px"]),
+            ("the networks' own key points (O-Net, L-Net)", doc["network_keypoint_error_px"]),
+        ]
+    for title, table in tables:
+        print(f"{title} (px; along / across the true toe line D-E):")
+        for name, stats in table.items():
+            print(
+                f"  {name}  median {stats['median_px']:6.2f}   p95 {stats['p95_px']:6.2f}   "
+                f"max {stats['max_px']:6.2f}   along {stats['along_median_px']:5.2f} / "
+                f"{stats['along_p95_px']:5.2f}   across {stats['across_median_px']:5.2f} / "
+                f"{stats['across_p95_px']:5.2f}"
+            )
     wall, cpu = doc["time_per_image_ms"], doc["cpu_time_per_image_ms"]
     print(
         f"time per image: median {wall['median']:.1f} ms wall, {cpu['median']:.1f} ms CPU "
@@ -215,6 +226,14 @@ def _cascade_options(p: argparse.ArgumentParser) -> None:
         help="on: P-Net leaves out the windows that see only plain, straight substrate stripe (with the "
         "stripe band); off: every window touching the stripe, as published (default: the models' "
         "cascade.json)",
+    )
+    p.add_argument(
+        "--stripe-keypoints",
+        choices=("on", "off"),
+        default=None,
+        help="on: each detection's key points from the laser stripe around it (toes where it leaves the "
+        "substrate line, apex where it stands highest; the networks' points where it shows no section); "
+        "off: the networks' points (default: the models' cascade.json)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON document")
 

@@ -64,6 +64,12 @@ plain substrate: stripe blocks on the stripe's straight line, no thicker than it
 breaks the stripe, so such a window cannot frame one, and it is most of every level. On the five evaluation
 sets (2,800 images) every detection, box and key point is the same with and without it, while P-Net hands
 R-Net a third fewer candidates.
+
+Not the published cascade: ``stripe_keypoints`` (``cascade.json``; off by default). Each detection's key
+points are taken from the laser stripe around it (stripe_keypoints.py: toes.py's section analysis in the
+image plane, seeded by the networks' points, which stay on the detection as ``network_keypoints_px``), and
+its box frames them. Why: the networks' points wander along the stripe (toe p95 6-10 px on the fresh sets),
+the stripe's toes do not (p95 under 3 px). It costs 1.3 ms per image, which is why it is off.
 """
 
 from __future__ import annotations
@@ -106,6 +112,7 @@ from station.measure.mtcnn_boxes import (
     square_boxes,
 )
 from station.measure.onnx_tuning import HEADS_OUTPUT, softmax_model, tune_graph
+from station.measure.stripe_keypoints import keypoints_from_stripe
 
 STAGES = ("pnet", "rnet", "onet")
 DEFAULT_FACTOR = 0.709
@@ -140,6 +147,8 @@ class Detection:
     keypoints_px: np.ndarray | None
     # O-Net's regressed box where ``box_px`` frames the key points instead (``keypoint_box_margin_px``)
     regressed_box_px: tuple[float, float, float, float] | None = None
+    # the networks' key points (O-Net, L-Net) where ``keypoints_px`` come from the stripe (stripe_keypoints)
+    network_keypoints_px: np.ndarray | None = None
 
     def to_dict(self) -> dict[str, Any]:
         doc: dict[str, Any] = {"box": [float(v) for v in self.box_px], "score": float(self.score)}
@@ -172,6 +181,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
         "wide_levels": [],
         "fallback_min_size_px": None,
         "skip_plain_stripe": False,
+        "stripe_keypoints": False,
         "measurement": {},
     }
     path = model_dir / SETTINGS_FILE
@@ -194,6 +204,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             "wide_levels",
             "fallback_min_size_px",
             "skip_plain_stripe",
+            "stripe_keypoints",
             "measurement",
         )
         settings.update({k: doc[k] for k in keys if k in doc})
@@ -332,6 +343,7 @@ class Cascade:
         wide_levels: Sequence[float] | None = None,
         fallback_min_size_px: float | None = None,
         skip_plain_stripe: bool | None = None,
+        stripe_keypoints: bool | None = None,
     ) -> None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         defaults = read_settings(folder)
@@ -352,6 +364,9 @@ class Cascade:
         skip_plain = defaults["skip_plain_stripe"] if skip_plain_stripe is None else skip_plain_stripe
         if not isinstance(skip_plain, bool):
             raise InputError(f"skip_plain_stripe must be true or false, got {skip_plain!r}")
+        from_stripe = defaults["stripe_keypoints"] if stripe_keypoints is None else stripe_keypoints
+        if not isinstance(from_stripe, bool):
+            raise InputError(f"stripe_keypoints must be true or false, got {from_stripe!r}")
         if not all(isinstance(v, int | float) and 0.05 <= float(v) <= 1.0 for v in passes):
             raise InputError(f"keypoint_passes must be shares of the box side in [0.05, 1], got {passes}")
         if kp_margin is not None and not 0.0 <= float(kp_margin) <= 50.0:
@@ -402,6 +417,8 @@ class Cascade:
         self.band_settings = BandSettings()
         # with the stripe band: P-Net leaves out the windows that see only plain, straight substrate stripe
         self.skip_plain_stripe = skip_plain and stripe_band
+        # key points from the stripe of the image (stripe_keypoints.py) where it shows the section
+        self.stripe_keypoints = from_stripe
         t1 = self.thresholds[0]
         self._logit_cut = math.log(t1 / (1.0 - t1)) - LOGIT_MARGIN if 0.0 < t1 < 1.0 else -math.inf
         self.last_band: StripeBand | None = None  # the band the last stage1 used (None: whole image)
@@ -758,7 +775,7 @@ class Cascade:
             boxes = boxes + offset
             if points is not None:
                 points = self.refine_keypoints(image, boxes, points + offset[0, :2].reshape(1, 1, 2))
-        return self._final(boxes, points)
+        return self.from_stripe(image, self._final(boxes, points))
 
     def _detect(
         self, image: np.ndarray, band: StripeBand | bool | None, window_px: tuple[float, float] | None = None
@@ -772,7 +789,30 @@ class Cascade:
         if boxes.shape[0] == 0 and self.has_second_pass and stripe_seen:
             found = self.stage1(image, self.last_band, integral, window_px, second=True)
             boxes, points = self.stage3(image, self.stage2(image, found, integral), integral)
-        return self._final(boxes, self.refine_keypoints(image, boxes, points, integral))
+        points = self.refine_keypoints(image, boxes, points, integral)
+        return self.from_stripe(image, self._final(boxes, points))
+
+    def from_stripe(self, image: np.ndarray, detections: list[Detection]) -> list[Detection]:
+        """With ``stripe_keypoints``: each detection's key points as the stripe around them shows them (the
+        networks' stay as ``network_keypoints_px``), its box framing them as O-Net's key points framed it.
+        A detection whose stripe shows no section is left as it is."""
+        if not self.stripe_keypoints:
+            return detections
+        grey = _grey(image)
+        margin = self.keypoint_box_margin_px
+        out = []
+        for det in detections:
+            net = det.keypoints_px
+            found = None if net is None else keypoints_from_stripe(grey, det.box_px, net)
+            if found is None:
+                out.append(det)
+                continue
+            box = det.box_px
+            if margin is not None:
+                (x1, y1), (x2, y2) = found.min(axis=0) - margin, found.max(axis=0) + margin
+                box = (float(x1), float(y1), float(x2), float(y2))
+            out.append(replace(det, box_px=box, keypoints_px=found, network_keypoints_px=net))
+        return out
 
     def refine_keypoints(
         self,

@@ -140,6 +140,7 @@ def evaluate_cascade(
     per_group: dict[str, dict[str, int]] = {}
     n_truth = n_hit = n_det = n_false = 0
     errors: list[np.ndarray] = []
+    net_errors: list[np.ndarray] = []  # the networks' own points, where the stripe gave the reported ones
     times_s: list[float] = []
     cpu_s: list[float] = []
     misses: list[str] = []
@@ -166,7 +167,34 @@ def evaluate_cascade(
             else:
                 n_hit += 1
                 if hit.keypoints_px is not None and truth.keypoints_px is not None:
-                    errors.append(_point_errors(np.asarray(hit.keypoints_px), np.asarray(truth.keypoints_px)))
+                    true_px = np.asarray(truth.keypoints_px)
+                    errors.append(_point_errors(np.asarray(hit.keypoints_px), true_px))
+                    net = hit.keypoints_px if hit.network_keypoints_px is None else hit.network_keypoints_px
+                    net_errors.append(_point_errors(np.asarray(net), true_px))
+    return {
+        "images": len(times_s),
+        "beads": n_truth,
+        "detections": n_det,
+        "recall": n_hit / n_truth if n_truth else float("nan"),
+        "precision": (n_det - n_false) / n_det if n_det else float("nan"),
+        "false_detections": n_false,
+        "keypoint_error_px": _per_point(errors),
+        # O-Net's (and L-Net's) points before the stripe stage: the networks' own share (stripe_keypoints)
+        "network_keypoint_error_px": _per_point(net_errors),
+        "time_per_image_ms": _time_stats_ms(times_s),
+        "cpu_time_per_image_ms": _time_stats_ms(cpu_s),
+        "missed": misses,  # every missed image: what the next training data should cover
+        "missed_count": len(misses),
+        **(
+            {"per_group": {k: _group_figures(v) for k, v in sorted(per_group.items())}}
+            if groups is not None
+            else {}
+        ),
+    }
+
+
+def _per_point(errors: list[np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per key point: median, p95 and max distance, and median and p95 of its parts along and across."""
     per_point: dict[str, dict[str, float]] = {}
     if errors:
         err = np.stack(errors)  # items x points x (distance, along, across)
@@ -180,24 +208,7 @@ def evaluate_cascade(
                 "across_median_px": float(np.nanmedian(err[:, k, 2])),
                 "across_p95_px": float(np.nanpercentile(err[:, k, 2], 95)),
             }
-    return {
-        "images": len(times_s),
-        "beads": n_truth,
-        "detections": n_det,
-        "recall": n_hit / n_truth if n_truth else float("nan"),
-        "precision": (n_det - n_false) / n_det if n_det else float("nan"),
-        "false_detections": n_false,
-        "keypoint_error_px": per_point,
-        "time_per_image_ms": _time_stats_ms(times_s),
-        "cpu_time_per_image_ms": _time_stats_ms(cpu_s),
-        "missed": misses,  # every missed image: what the next training data should cover
-        "missed_count": len(misses),
-        **(
-            {"per_group": {k: _group_figures(v) for k, v in sorted(per_group.items())}}
-            if groups is not None
-            else {}
-        ),
-    }
+    return per_point
 
 
 def _point_errors(found_px: np.ndarray, truth_px: np.ndarray) -> np.ndarray:

@@ -172,6 +172,25 @@ def test_eval_echoes_the_plain_stripe_skip_and_finds_the_same_without_it(
     assert exit_info.value.code == 2 and "--skip-plain-stripe" in capsys.readouterr().err
 
 
+def test_eval_with_stripe_keypoints_reports_them_and_the_networks_own(
+    rendered: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    off = _run_json(["mtcnn", "eval", "--data", str(rendered), "--json"], capsys)
+    on = _run_json(["mtcnn", "eval", "--data", str(rendered), "--stripe-keypoints", "on", "--json"], capsys)
+    assert off["stripe_keypoints"] is False and on["stripe_keypoints"] is True
+    assert off["network_keypoint_error_px"] == off["keypoint_error_px"]  # off: the networks' points
+    assert on["network_keypoint_error_px"] == off["keypoint_error_px"]  # the same detections under it
+    assert on["keypoint_error_px"] != on["network_keypoint_error_px"]
+    # the toes from the stripe: every one within a pixel, and the worst of them better than the networks'
+    worst = {
+        doc["stripe_keypoints"]: [doc["keypoint_error_px"][p]["max_px"] for p in "BCDE"] for doc in (on, off)
+    }
+    assert max(worst[True]) < 1.0 and max(worst[True]) < max(worst[False])
+    assert main(["mtcnn", "eval", "--data", str(rendered), "--stripe-keypoints", "on"]) == 0
+    out = capsys.readouterr().out
+    assert "from the stripe" in out and "the networks' own key points" in out
+
+
 def test_unreadable_or_missing_image_is_an_input_error_naming_the_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -1,0 +1,91 @@
+"""Key points from the stripe of one image (``stripe_keypoints``): toes and apex as the image shows them."""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+
+from simulators.optics import SectionConfig, pair_seed, render_random_section
+from simulators.optics.render import RenderedPair
+from station.errors import InputError
+from station.measure.mtcnn import Cascade, default_model_dir, read_settings
+from station.measure.stripe_keypoints import StripeKeypointSettings, keypoints_from_stripe
+
+GLUES = ("white", "blue", "black")
+
+
+@cache
+def _pair(i: int) -> RenderedPair:
+    return render_random_section(
+        pair_seed(7, i), glue=GLUES[i % 3], bead_present=True, config=SectionConfig()
+    )
+
+
+def _truth(pair: RenderedPair) -> tuple[np.ndarray, tuple[float, float, float, float], np.ndarray]:
+    truth = np.asarray(pair.truth["keypoints_left_px"], dtype=np.float64)
+    along = (truth[4] - truth[3]) / np.linalg.norm(truth[4] - truth[3])
+    box = tuple(float(v) for v in pair.truth["bbox_left_px"])
+    return truth, box, along  # type: ignore[return-value]
+
+
+@pytest.mark.parametrize("i", [0, 1, 2])
+@pytest.mark.parametrize("outward", [True, False])
+def test_points_off_along_the_stripe_come_back_to_the_toes_and_the_crown(i: int, outward: bool) -> None:
+    """Seeds 6 px off along the stripe (where O-Net's points err) end within a pixel of the true toes."""
+    truth, box, along = _truth(_pair(i))
+    shift = np.array([5.0, -6.0, 6.0, -6.0, 6.0]) * (1.0 if outward else -1.0)
+    seeds = truth + np.outer(shift, along)
+    found = keypoints_from_stripe(_pair(i).left, box, seeds)
+    assert found is not None
+    error_px = np.linalg.norm(found - truth, axis=1)
+    assert np.all(error_px[1:] < 1.0), error_px  # B, C, D, E
+    assert error_px[0] < 3.0, error_px  # A, from 5 px: a crown is flat along the stripe
+
+
+def test_no_stripe_or_a_plain_one_gives_no_points() -> None:
+    truth, box, along = _truth(_pair(0))
+    assert keypoints_from_stripe(np.zeros((1024, 1280), np.uint8), box, truth) is None
+    # seeds on the substrate far beside the bead: the stripe there shows no section
+    beside = truth + along * 350.0
+    lo, hi = beside.min(axis=0) - 4.0, beside.max(axis=0) + 4.0
+    assert keypoints_from_stripe(_pair(0).left, (lo[0], lo[1], hi[0], hi[1]), beside) is None
+    assert keypoints_from_stripe(_pair(0).left, box, np.full((5, 2), np.nan)) is None
+    assert keypoints_from_stripe(_pair(0).left, box, np.repeat(truth[:1], 5, axis=0)) is None  # D = E
+
+
+def test_a_section_beyond_the_networks_reach_is_refused() -> None:
+    """Points that would move farther than the guard allows are another feature, not this bead."""
+    truth, box, along = _truth(_pair(0))
+    seeds = truth + np.outer([5.0, -6.0, 6.0, -6.0, 6.0], along)
+    tight = StripeKeypointSettings(max_shift_share=0.0, min_shift_px=2.0)
+    assert keypoints_from_stripe(_pair(0).left, box, seeds, tight) is None
+    assert keypoints_from_stripe(_pair(0).left, box, seeds) is not None
+
+
+def test_the_cascade_reports_the_stripe_points_and_keeps_the_networks() -> None:
+    image = _pair(0).left
+    truth, _, _ = _truth(_pair(0))
+    plain = Cascade(stripe_keypoints=False).detect(image)
+    from_stripe = Cascade(stripe_keypoints=True).detect(image)
+    assert len(plain) == len(from_stripe) >= 1
+    assert plain[0].network_keypoints_px is None
+    det = from_stripe[0]
+    assert det.network_keypoints_px is not None and det.keypoints_px is not None
+    np.testing.assert_allclose(det.network_keypoints_px, plain[0].keypoints_px)
+    assert not np.allclose(det.keypoints_px, det.network_keypoints_px)
+    toes_stripe = np.linalg.norm(det.keypoints_px[1:] - truth[1:], axis=1)
+    toes_net = np.linalg.norm(det.network_keypoints_px[1:] - truth[1:], axis=1)
+    assert toes_stripe.max() < 1.0 and toes_stripe.sum() < toes_net.sum()
+    margin = read_settings(default_model_dir())["keypoint_box_margin_px"]
+    np.testing.assert_allclose(det.box_px[:2], det.keypoints_px.min(axis=0) - margin)
+    np.testing.assert_allclose(det.box_px[2:], det.keypoints_px.max(axis=0) + margin)
+    assert det.regressed_box_px == plain[0].regressed_box_px
+
+
+def test_the_option_is_off_by_default_and_checked() -> None:
+    assert read_settings(default_model_dir())["stripe_keypoints"] is False
+    assert Cascade().stripe_keypoints is False and Cascade(stripe_keypoints=True).stripe_keypoints
+    with pytest.raises(InputError, match="stripe_keypoints"):
+        Cascade(stripe_keypoints="yes")  # type: ignore[arg-type]
