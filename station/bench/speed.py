@@ -95,8 +95,9 @@ def bench_cascade(
     are timed as ``detect`` runs them (one integral image shared by the P-Net band levels and the
     R-Net / O-Net crops):
     ``prep`` = stripe band + integral image, ``pnet`` = stage 1 (pyramid, P-Net, NMS), ``rnet``, ``onet``,
-    ``lnet`` = the L-Net passes over O-Net's key points (0 without L-Net), ``stripe`` = the key points
-    from the stripe (``stripe_keypoints``; 0 when off, the folder's default unless ``stripe_keypoints``).
+    ``lnet`` = the L-Net passes over O-Net's key points (0 without L-Net), ``stripe`` = the detections
+    framed and their key points taken from the stripe (``stripe_keypoints``: the folder's default unless
+    given; off, this stage is only the framing, 0.06 ms).
     ``detect_in``: the right image searched only where the left detection can appear (pipeline.py's
     epipolar region of the left box), as the pipeline does for every pair with a left detection.
     ``detect_near``: R-Net / O-Net alone on squares of the left box's size there (``stereo_near``).
@@ -134,7 +135,7 @@ def bench_cascade(
         c4, t4 = time.process_time(), time.perf_counter()
         points = cascade.refine_keypoints(prepared, b3, points, integral)
         c5, t5 = time.process_time(), time.perf_counter()
-        cascade.from_stripe(prepared, cascade._final(b3, points))
+        cascade.finish(prepared, b3, points)
         c6, t6 = time.process_time(), time.perf_counter()
         for name, c_s, t_s in (
             ("pnet", c2 - c1, t2 - t1),

@@ -775,7 +775,7 @@ class Cascade:
             boxes = boxes + offset
             if points is not None:
                 points = self.refine_keypoints(image, boxes, points + offset[0, :2].reshape(1, 1, 2))
-        return self.from_stripe(image, self._final(boxes, points))
+        return self.finish(image, boxes, points)
 
     def _detect(
         self, image: np.ndarray, band: StripeBand | bool | None, window_px: tuple[float, float] | None = None
@@ -790,6 +790,11 @@ class Cascade:
             found = self.stage1(image, self.last_band, integral, window_px, second=True)
             boxes, points = self.stage3(image, self.stage2(image, found, integral), integral)
         points = self.refine_keypoints(image, boxes, points, integral)
+        return self.finish(image, boxes, points)
+
+    def finish(self, image: np.ndarray, boxes: np.ndarray, points: np.ndarray | None) -> list[Detection]:
+        """The last stage's boxes (1-based, with scores) and key points as the detections :meth:`detect`
+        returns: framed by their key points (``keypoint_box_margin_px``), then from the stripe."""
         return self.from_stripe(image, self._final(boxes, points))
 
     def from_stripe(self, image: np.ndarray, detections: list[Detection]) -> list[Detection]:

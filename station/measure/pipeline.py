@@ -33,7 +33,7 @@ from station.geometry import FloatArray, PinholeCamera, StereoRig
 from station.measure.bead import D, E, bead_centre_mm, bead_height_mm, bead_width_mm, cross_section_area_mm2
 from station.measure.refine import RefineResult, RefineSettings, refine_keypoints
 from station.measure.stereo_match import StripeCloud, ideal_rig, project_px, triangulate_stripes, undistort_px
-from station.measure.stripe import StripeCurve, extract_centres, median_f64, stripe_axis
+from station.measure.stripe import StripeCurve, extract_centres, median_f64, stripe_axis, stripe_roi
 from station.measure.toes import Section, ToeSettings, safe_analyse_section
 
 METHODS = ("ours", "refined", "cascade")
@@ -264,28 +264,6 @@ def _best(dets: Sequence[DetectionLike], min_score: float) -> DetectionLike | No
     best = max(good, key=lambda d: float(d.score))
     regressed = getattr(best, "regressed_box_px", None)
     return best if regressed is None else _Box(regressed, float(best.score), best.keypoints_px)
-
-
-def _roi(
-    box: tuple[float, float, float, float],
-    axis: str,
-    along: float,
-    across: float,
-    min_along_px: float = 0.0,
-    drift: float = 0.0,
-) -> tuple[float, float, float, float]:
-    """The stripe ROI: the detected box widened along the stripe (substrate for the line fit on both sides,
-    at least ``min_along_px``) and across it, by ``across`` of its size plus ``drift`` times the along
-    widening (a stripe rising at that slope beyond the box stays inside)."""
-    x1, y1, x2, y2 = (float(v) for v in box)
-    w, h = x2 - x1, y2 - y1
-    if axis == "columns":
-        mx = max(along * w, min_along_px)
-        my = across * h + drift * mx
-    else:
-        my = max(along * h, min_along_px)
-        mx = across * w + drift * my
-    return x1 - mx, y1 - my, x2 + mx, y2 + my
 
 
 def _fresh(result: SectionResult) -> SectionResult:
@@ -665,8 +643,8 @@ class BeadMeasurer:
         cfg = self.settings
         (box_l, box_r), (axis_l, axis_r), (along, drift) = boxes, axes, widening
         margins = (along, cfg.roi_margin_across, cfg.roi_min_along_px)
-        curve_l = extract_centres(left, _roi(box_l, axis_l, *margins, drift), axis=axis_l)
-        curve_r = extract_centres(right, _roi(box_r, axis_r, *margins, drift), axis=axis_r)
+        curve_l = extract_centres(left, stripe_roi(box_l, axis_l, *margins, drift), axis=axis_l)
+        curve_r = extract_centres(right, stripe_roi(box_r, axis_r, *margins, drift), axis=axis_r)
         clock.lap("stripe")
         cloud = triangulate_stripes(
             self.rig, curve_l, curve_r, plane_tol_mm=cfg.toes.plane_tol_mm, mono_agree_px=cfg.mono_agree_px

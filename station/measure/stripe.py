@@ -657,6 +657,28 @@ def block_centroid_px(
     return None if not np.all(np.isfinite(c[0])) else c[0]
 
 
+def stripe_roi(
+    box: tuple[float, float, float, float],
+    axis: str,
+    along: float,
+    across: float,
+    min_along_px: float = 0.0,
+    drift: float = 0.0,
+) -> tuple[float, float, float, float]:
+    """The stripe ROI: the detected box widened along the stripe (substrate for the line fit on both sides,
+    at least ``min_along_px``) and across it, by ``across`` of its size plus ``drift`` times the along
+    widening (a stripe rising at that slope beyond the box stays inside)."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    w, h = x2 - x1, y2 - y1
+    if axis == "columns":
+        mx = max(along * w, min_along_px)
+        my = across * h + drift * mx
+    else:
+        my = max(along * h, min_along_px)
+        mx = across * w + drift * my
+    return x1 - mx, y1 - my, x2 + mx, y2 + my
+
+
 def stripe_axis(direction_px: FloatArray) -> str:
     """Scan by columns when the stripe runs closer to horizontal than vertical, else by rows."""
     return "columns" if abs(float(direction_px[0])) >= abs(float(direction_px[1])) else "rows"

@@ -26,7 +26,7 @@ import numpy as np
 
 from station.geometry import FloatArray
 from station.measure.bead import A, D, E
-from station.measure.stripe import extract_centres, stripe_axis
+from station.measure.stripe import extract_centres, stripe_axis, stripe_roi
 from station.measure.toes import ToeSettings, safe_analyse_section
 
 # the scale that makes an image pixel read as the laser-plane length it covers at this rig's working
@@ -50,17 +50,6 @@ class StripeKeypointSettings:
     max_shift_share: float = 0.35
     min_shift_px: float = 8.0
     toes: ToeSettings = field(default_factory=ToeSettings)
-
-
-def _roi(
-    box_px: tuple[float, float, float, float], axis: str, cfg: StripeKeypointSettings
-) -> tuple[float, float, float, float]:
-    x1, y1, x2, y2 = box_px
-    if axis == "columns":
-        mx, my = max(cfg.along * (x2 - x1), cfg.min_along_px), cfg.across * (y2 - y1)
-    else:
-        mx, my = cfg.across * (x2 - x1), max(cfg.along * (y2 - y1), cfg.min_along_px)
-    return x1 - mx, y1 - my, x2 + mx, y2 + my
 
 
 class _Frame:
@@ -100,7 +89,8 @@ def keypoints_from_stripe(
     if pts.shape != (5, 2) or not np.all(np.isfinite(pts)) or np.linalg.norm(pts[E] - pts[D]) < 2.0:
         return None
     axis = stripe_axis(pts[E] - pts[D])
-    curve = extract_centres(grey, _roi(box_px, axis, cfg), axis=axis, subpixel_ends=False)
+    roi = stripe_roi(box_px, axis, cfg.along, cfg.across, cfg.min_along_px)
+    curve = extract_centres(grey, roi, axis=axis, subpixel_ends=False)
     if len(curve) < cfg.min_points:
         return None
     frame = _Frame(pts)

@@ -493,13 +493,14 @@ def test_a_fallback_whose_refined_points_find_no_stripe_is_not_measured() -> Non
 
 
 def test_roi_across_margin_grows_with_the_drift_over_the_along_widening() -> None:
-    from station.measure.pipeline import _roi
+    from station.measure.stripe import stripe_roi
 
     box = (100.0, 200.0, 300.0, 240.0)  # 200 x 40 px
-    assert _roi(box, "columns", 0.3, 0.15) == pytest.approx((40.0, 194.0, 360.0, 246.0))
+    assert stripe_roi(box, "columns", 0.3, 0.15) == pytest.approx((40.0, 194.0, 360.0, 246.0))
     # 60 px along each side at slope 0.5: 30 px more across each side
-    assert _roi(box, "columns", 0.3, 0.15, 0.0, 0.5) == pytest.approx((40.0, 164.0, 360.0, 276.0))
-    assert _roi(box, "rows", 0.3, 0.15, 0.0, 0.5) == pytest.approx((100.0 - 30.0 - 6.0, 188.0, 336.0, 252.0))
+    assert stripe_roi(box, "columns", 0.3, 0.15, 0.0, 0.5) == pytest.approx((40.0, 164.0, 360.0, 276.0))
+    rows = stripe_roi(box, "rows", 0.3, 0.15, 0.0, 0.5)
+    assert rows == pytest.approx((100.0 - 30.0 - 6.0, 188.0, 336.0, 252.0))
 
 
 def test_a_side_without_substrate_is_measured_again_with_a_wider_roi() -> None:
