@@ -89,3 +89,27 @@ def test_the_option_is_off_by_default_and_checked() -> None:
     assert Cascade().stripe_keypoints is False and Cascade(stripe_keypoints=True).stripe_keypoints
     with pytest.raises(InputError, match="stripe_keypoints"):
         Cascade(stripe_keypoints="yes")  # type: ignore[arg-type]
+
+
+def test_the_stereo_search_takes_the_stripe_points_too_and_the_bench_names_the_option() -> None:
+    """The pipeline's right-image searches (detect_near, detect_in) end as detect does."""
+    from station.bench.accuracy import make_detector
+    from station.measure.pipeline import BeadMeasurer
+
+    pair = _pair(1)
+    cascade = Cascade(stripe_keypoints=True)
+    left = cascade.detect(pair.left)
+    assert left and left[0].network_keypoints_px is not None
+    region = BeadMeasurer(pair.stereo, cascade).transfer_box(left[0].box_px, "left")
+    assert region is not None
+    x1, y1, x2, y2 = left[0].box_px
+    near = cascade.detect_near(pair.right, region, max(x2 - x1, y2 - y1) + 1.0)
+    within = cascade.detect_in(pair.right, region)
+    truth = np.asarray(pair.truth["keypoints_right_px"], dtype=np.float64)
+    for found in (near, within):
+        assert found and found[0].network_keypoints_px is not None and found[0].keypoints_px is not None
+        assert np.linalg.norm(found[0].keypoints_px[1:] - truth[1:], axis=1).max() < 1.0
+    detector, name = make_detector(None, fallback_sigma_px=1.5, seed=1, stripe_keypoints=True)
+    assert detector.stripe_keypoints and "stripe key points on" in name
+    plain, name = make_detector(None, fallback_sigma_px=1.5, seed=1)
+    assert not plain.stripe_keypoints and name.endswith("models")
