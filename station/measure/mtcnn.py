@@ -154,6 +154,8 @@ class Detection:
         doc: dict[str, Any] = {"box": [float(v) for v in self.box_px], "score": float(self.score)}
         if self.keypoints_px is not None:
             doc["landmarks"] = [[float(x), float(y)] for x, y in self.keypoints_px]
+        if self.network_keypoints_px is not None:  # the landmarks came from the stripe: the networks' too
+            doc["network_landmarks"] = [[float(x), float(y)] for x, y in self.network_keypoints_px]
         return doc
 
 

@@ -82,6 +82,10 @@ def test_the_cascade_reports_the_stripe_points_and_keeps_the_networks() -> None:
     np.testing.assert_allclose(det.box_px[:2], det.keypoints_px.min(axis=0) - margin)
     np.testing.assert_allclose(det.box_px[2:], det.keypoints_px.max(axis=0) + margin)
     assert det.regressed_box_px == plain[0].regressed_box_px
+    doc = det.to_dict()  # `station mtcnn detect --json`: both sets of points
+    np.testing.assert_allclose(doc["landmarks"], det.keypoints_px)
+    np.testing.assert_allclose(doc["network_landmarks"], det.network_keypoints_px)
+    assert "network_landmarks" not in plain[0].to_dict()
 
 
 def test_the_option_is_off_by_default_and_checked() -> None:
