@@ -11,8 +11,8 @@ The image is read as a section in the image plane: s along the network's toe lin
 its apex, both in pixels scaled by ``MM_PER_PX`` so toes.py's rules (gap lengths, ghost drops, reaches)
 read as they do along the stripe in the laser plane. It needs no calibration: the substrate's stripe is a
 straight line in the image, the toes are where the stripe leaves it, and projection keeps both. The apex is
-the image's farthest point from D-E, which for this rig's views lies within a fraction of a pixel of the
-laser plane's one.
+the image's farthest point from D-E. Along a flat crown that is ill-conditioned (a matter of microns of
+height), and the apex's p95 stays at 5-7 px on the fresh sets (docs/mtcnn-training.md).
 
 Not MTCNN as published (the networks' points stay on the detection as ``network_keypoints_px``). A box
 where the stripe shows no section keeps the networks' points.
@@ -39,7 +39,8 @@ UNRELIABLE = frozenset({"degenerate_section", "left_toe_not_found", "right_toe_n
 
 @dataclass(frozen=True)
 class StripeKeypointSettings:
-    """The ROI around a box: widened along the stripe (substrate for the line fit) and across it."""
+    """How the stripe around a detection is read: the ROI (the box widened along the stripe, for the
+    substrate line, and across it), the fewest centres, the guard against another feature, toes.py's rules."""
 
     along: float = 0.3  # share of the box's length along the stripe, each side ...
     min_along_px: float = 40.0  # ... and at least this many pixels
