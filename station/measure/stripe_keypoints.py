@@ -40,12 +40,11 @@ UNRELIABLE = frozenset({"degenerate_section", "left_toe_not_found", "right_toe_n
 @dataclass(frozen=True)
 class StripeKeypointSettings:
     """How the stripe around a detection is read: the ROI (the box widened along the stripe, for the
-    substrate line, and across it), the fewest centres, the guard against another feature, toes.py's rules."""
+    substrate line, and across it), the guard against another feature, toes.py's rules (fewest points too)."""
 
     along: float = 0.3  # share of the box's length along the stripe, each side ...
     min_along_px: float = 40.0  # ... and at least this many pixels
     across: float = 0.15  # share of the box's size across the stripe, each side
-    min_points: int = 12
     # the stripe's points may move each network point by at most this share of the networks' D-E length
     # (and ``min_shift_px``): a section found beyond that is another feature of the stripe, not this bead
     max_shift_share: float = 0.35
@@ -92,7 +91,7 @@ def keypoints_from_stripe(
     axis = stripe_axis(pts[E] - pts[D])
     roi = stripe_roi(box_px, axis, cfg.along, cfg.across, cfg.min_along_px)
     curve = extract_centres(grey, roi, axis=axis, subpixel_ends=False)
-    if len(curve) < cfg.min_points:
+    if len(curve) < cfg.toes.min_points:  # too few for a section: toes.py would say so, later
         return None
     frame = _Frame(pts)
     toes = replace(cfg.toes, blur_mm=float(np.sqrt(2.0) * curve.sigma_px * MM_PER_PX))
