@@ -114,8 +114,8 @@ def bench_cascade(
     cascade.detect(images[0])  # warm the sessions
     references_ms = [reference_ms()]  # the host's speed before and after the timed loop
     wall, cpu = [], []
-    stages: dict[str, list[float]] = {"pnet": [], "rnet": [], "onet": [], "lnet": [], "stripe": []}
-    stages_cpu: dict[str, list[float]] = {k: [] for k in ("prep", "pnet", "rnet", "onet", "lnet", "stripe")}
+    stages: dict[str, list[float]] = {"pnet": [], "rnet": [], "onet": [], "keypoints": []}
+    stages_cpu: dict[str, list[float]] = {k: [] for k in ("prep", "pnet", "rnet", "onet", "keypoints")}
     candidates: dict[str, list[int]] = {"pnet": [], "rnet": []}
     for image in images:
         c0, t0 = time.process_time(), time.perf_counter()
@@ -133,16 +133,13 @@ def bench_cascade(
         c3, t3 = time.process_time(), time.perf_counter()
         b3, points = cascade.stage3(prepared, b2, integral)
         c4, t4 = time.process_time(), time.perf_counter()
-        points = cascade.refine_keypoints(prepared, b3, points, integral)
+        cascade.keypoints(prepared, b3, points, integral)
         c5, t5 = time.process_time(), time.perf_counter()
-        cascade.finish(prepared, b3, points)
-        c6, t6 = time.process_time(), time.perf_counter()
         for name, c_s, t_s in (
             ("pnet", c2 - c1, t2 - t1),
             ("rnet", c3 - c2, t3 - t2),
             ("onet", c4 - c3, t4 - t3),
-            ("lnet", c5 - c4, t5 - t4),
-            ("stripe", c6 - c5, t6 - t5),
+            ("keypoints", c5 - c4, t5 - t4),
         ):
             stages[name].append(t_s)
             stages_cpu[name].append(c_s)

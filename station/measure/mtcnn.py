@@ -112,7 +112,7 @@ from station.measure.mtcnn_boxes import (
     square_boxes,
 )
 from station.measure.onnx_tuning import HEADS_OUTPUT, softmax_model, tune_graph
-from station.measure.stripe_keypoints import keypoints_from_stripe
+from station.measure.stripe_keypoints import StripeReading, read_stripe
 
 STAGES = ("pnet", "rnet", "onet")
 DEFAULT_FACTOR = 0.709
@@ -689,15 +689,28 @@ class Cascade:
         """
         if self.keypoint_box_margin_px is None or points is None or points.shape[0] == 0:
             return _detections(boxes, points)
-        margin = self.keypoint_box_margin_px
-        framed = np.column_stack([points.min(axis=1) - margin, points.max(axis=1) + margin]) + 1.0  # 1-based
-        keep = nms(framed, boxes[:, 4], KEYPOINT_BOX_NMS, "Min")  # highest score first
+        framed, keep = self._framed(boxes, points)
         return [
             replace(det, regressed_box_px=_box_0based(boxes[k]))
-            for k, det in zip(
-                keep, _detections(np.column_stack([framed, boxes[:, 4]]), points, keep), strict=True
-            )
+            for k, det in zip(keep, _detections(framed, points, keep), strict=True)
         ]
+
+    def _framed(
+        self, boxes: np.ndarray, points: np.ndarray, merge: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes framing their key points (1-based, with the scores; O-Net's own without a margin) and the
+        rows kept (``merge``: one per bead, ``KEYPOINT_BOX_NMS``), highest score first."""
+        if self.keypoint_box_margin_px is None:
+            framed = np.array(boxes[:, :5], dtype=np.float64)
+        else:
+            margin = self.keypoint_box_margin_px
+            hull = np.column_stack([points.min(axis=1) - margin, points.max(axis=1) + margin]) + 1.0
+            framed = np.column_stack([hull, boxes[:, 4]])
+        if not merge:
+            return framed, np.arange(len(framed))
+        if self.keypoint_box_margin_px is None:
+            return framed, np.argsort(-framed[:, 4], kind="stable")
+        return framed, nms(framed, framed[:, 4], KEYPOINT_BOX_NMS, "Min")  # highest score first
 
     def detect(self, image_u8: np.ndarray) -> list[Detection]:
         """Detections in 0-based pixels, highest score first."""
@@ -776,8 +789,8 @@ class Cascade:
             boxes, points = self.stage3(window, boxes - offset, integral)
             boxes = boxes + offset
             if points is not None:
-                points = self.refine_keypoints(image, boxes, points + offset[0, :2].reshape(1, 1, 2))
-        return self.finish(image, boxes, points)
+                points = points + offset[0, :2].reshape(1, 1, 2)
+        return self.keypoints(image, boxes, points)
 
     def _detect(
         self, image: np.ndarray, band: StripeBand | bool | None, window_px: tuple[float, float] | None = None
@@ -791,35 +804,79 @@ class Cascade:
         if boxes.shape[0] == 0 and self.has_second_pass and stripe_seen:
             found = self.stage1(image, self.last_band, integral, window_px, second=True)
             boxes, points = self.stage3(image, self.stage2(image, found, integral), integral)
-        points = self.refine_keypoints(image, boxes, points, integral)
-        return self.finish(image, boxes, points)
+        return self.keypoints(image, boxes, points, integral)
 
-    def finish(self, image: np.ndarray, boxes: np.ndarray, points: np.ndarray | None) -> list[Detection]:
-        """The last stage's boxes (1-based, with scores) and key points as the detections :meth:`detect`
-        returns: framed by their key points (``keypoint_box_margin_px``), then from the stripe."""
-        return self.from_stripe(image, self._final(boxes, points))
+    def keypoints(
+        self,
+        image: np.ndarray,
+        boxes: np.ndarray,
+        points: np.ndarray | None,
+        integral: np.ndarray | None = None,
+    ) -> list[Detection]:
+        """O-Net's boxes (1-based, with scores) and key points as the detections :meth:`detect` returns,
+        with their final key points: L-Net's passes over O-Net's points, then the boxes framed by them
+        (``keypoint_box_margin_px``); with ``stripe_keypoints``, the stripe's points instead."""
+        if not self.stripe_keypoints or points is None or points.shape[0] == 0:
+            return self._final(boxes, self.refine_keypoints(image, boxes, points, integral))
+        return self._stripe_first(image, boxes, points, integral)
 
-    def from_stripe(self, image: np.ndarray, detections: list[Detection]) -> list[Detection]:
-        """With ``stripe_keypoints``: each detection's key points as the stripe around them shows them (the
-        networks' stay as ``network_keypoints_px``), its box framing them as O-Net's key points framed it.
-        A detection whose stripe shows no section is left as it is."""
-        if not self.stripe_keypoints:
-            return detections
+    def _stripe_first(
+        self, image: np.ndarray, boxes: np.ndarray, points: np.ndarray, integral: np.ndarray | None
+    ) -> list[Detection]:
+        """The key points from the stripe, seeded by O-Net's; L-Net first only where that reading fails.
+
+        Why: L-Net's two passes over every detection cost about 1 ms an image; seeded by O-Net's points the
+        stripe reads 95 % of the detections whole (in the ROI, crown seen: ``StripeReading.complete``), and
+        their points are those L-Net's seeds give (median within 0.1 px, eight evaluation sets). For the
+        rest (mostly a box O-Net left short of a long dim flank, or of a tall black bead's crown) L-Net's
+        points reach further, and the stripe is read again from them; where it still shows no section,
+        L-Net's points stand, as without the stage. Boxes framing one bead's points are then merged as
+        ``_final`` merges them.
+        """
+        framed, rows = self._framed(boxes, points)
         grey = _grey(image)
+        networks = {int(k): points[k] for k in rows}  # each bead's networks' points: O-Net's, or L-Net's
+        found: dict[int, np.ndarray | None] = {}
+        for k in networks:
+            reading = self._read_stripe(grey, framed[k], networks[k])
+            found[k] = reading.points_px if reading is not None and reading.complete else None
+        unread = np.array([k for k, f in found.items() if f is None], dtype=np.intp)
+        if unread.size and self.lnet is not None:
+            refined = self.refine_keypoints(image, boxes[unread], points[unread], integral)
+            assert refined is not None
+            reframed, _ = self._framed(boxes[unread], refined, merge=False)
+            for j, k in enumerate(unread.tolist()):
+                networks[k] = refined[j]
+                reading = self._read_stripe(grey, reframed[j], refined[j])
+                found[k] = None if reading is None else reading.points_px
+        final = np.array(framed[rows], dtype=np.float64)  # 1-based boxes with O-Net's scores
+        kp = np.array(points[rows], dtype=np.float64)
+        for i, k in enumerate(rows.tolist()):
+            hit = found[k]
+            kp[i] = networks[k] if hit is None else hit
+            final[i, :4] = self._frame_box(kp[i], final[i, :4])
+        keep = nms(final, final[:, 4], KEYPOINT_BOX_NMS, "Min")  # highest score first
+        regressed = self.keypoint_box_margin_px is not None
+        return [
+            replace(
+                det,
+                regressed_box_px=_box_0based(boxes[k]) if regressed else None,
+                network_keypoints_px=None if found[k] is None else networks[k].astype(np.float64),
+            )
+            for k, det in zip(rows[keep].tolist(), _detections(final, kp, keep), strict=True)
+        ]
+
+    def _read_stripe(self, grey: np.ndarray, box: np.ndarray, points: np.ndarray) -> StripeReading | None:
+        """The stripe around one detection (``box``: 1-based) read from ``points`` (stripe_keypoints.py)."""
+        x1, y1, x2, y2 = (float(v) - 1.0 for v in box[:4])
+        return read_stripe(grey, (x1, y1, x2, y2), np.asarray(points, dtype=np.float64))
+
+    def _frame_box(self, points: np.ndarray, box: np.ndarray) -> np.ndarray:
+        """The 1-based box framing ``points`` (``keypoint_box_margin_px``); ``box`` without a margin."""
+        if self.keypoint_box_margin_px is None:
+            return box
         margin = self.keypoint_box_margin_px
-        out = []
-        for det in detections:
-            net = det.keypoints_px
-            found = None if net is None else keypoints_from_stripe(grey, det.box_px, net)
-            if found is None:
-                out.append(det)
-                continue
-            box = det.box_px
-            if margin is not None:
-                (x1, y1), (x2, y2) = found.min(axis=0) - margin, found.max(axis=0) + margin
-                box = (float(x1), float(y1), float(x2), float(y2))
-            out.append(replace(det, box_px=box, keypoints_px=found, network_keypoints_px=net))
-        return out
+        return np.concatenate([points.min(axis=0) - margin, points.max(axis=0) + margin]) + 1.0
 
     def refine_keypoints(
         self,
@@ -835,13 +892,13 @@ class Cascade:
 
 
 # cascade.json "measurement": what the measurement pipeline's cascade sets differently (measurement_cascade)
-MEASUREMENT_KEYS = ("thresholds", "keypoint_passes", "min_size_px")
+MEASUREMENT_KEYS = ("thresholds", "keypoint_passes", "min_size_px", "stripe_keypoints")
 
 
 def measurement_cascade(model_dir: Path | str | None = None, **settings: Any) -> Cascade:
     """The cascade as the measurement pipeline runs it: one thread, and the settings of cascade.json's
-    ``measurement`` object over the detector's (without one: no L-Net passes). ``settings`` override both
-    (a cell config's ``measure.params.cascade``).
+    ``measurement`` object over the detector's (without one: no L-Net passes, the networks' key points).
+    ``settings`` override both (a cell config's ``measure.params.cascade``).
 
     Why: the pipeline locates the toes and the apex from the stripe itself (toes.py) and needs the
     cascade's points only as a start. With L-Net's two passes (300 sections, seed 20261213) no ``ours``
@@ -860,7 +917,13 @@ def measurement_cascade(model_dir: Path | str | None = None, **settings: Any) ->
             code=ErrorCode.CONFIG,
             device="mtcnn",
         )
-    options: dict[str, Any] = {"intra_op_threads": 1, "keypoint_passes": (), **overrides, **settings}
+    options: dict[str, Any] = {
+        "intra_op_threads": 1,
+        "keypoint_passes": (),
+        "stripe_keypoints": False,
+        **overrides,
+        **settings,
+    }
     return Cascade(folder, **options)
 
 

@@ -49,7 +49,19 @@ class StripeKeypointSettings:
     # (and ``min_shift_px``): a section found beyond that is another feature of the stripe, not this bead
     max_shift_share: float = 0.35
     min_shift_px: float = 8.0
+    # a reading is incomplete (``StripeReading.complete``) with a point this near the ROI's edge (the
+    # section may go on beyond it) or without the crown (``apex_unseen``): better seeds may read it whole
+    edge_px: float = 2.0
     toes: ToeSettings = field(default_factory=ToeSettings)
+
+
+@dataclass(frozen=True)
+class StripeReading:
+    """The key points A..E (5 x 2, 0-based px) the stripe around a detection shows, and whether the section
+    lay whole inside the ROI with its crown seen."""
+
+    points_px: FloatArray
+    complete: bool
 
 
 class _Frame:
@@ -84,6 +96,17 @@ def keypoints_from_stripe(
     ``points_px`` (the networks' A..E) orient the section and seed the bead zone; ``box_px`` (0-based,
     inclusive) places the ROI.
     """
+    reading = read_stripe(grey, box_px, points_px, settings)
+    return None if reading is None else reading.points_px
+
+
+def read_stripe(
+    grey: np.ndarray,
+    box_px: tuple[float, float, float, float],
+    points_px: FloatArray,
+    settings: StripeKeypointSettings | None = None,
+) -> StripeReading | None:
+    """As :func:`keypoints_from_stripe`, with whether the reading is complete."""
     cfg = settings or StripeKeypointSettings()
     pts = np.asarray(points_px, dtype=np.float64)
     if pts.shape != (5, 2) or not np.all(np.isfinite(pts)) or np.linalg.norm(pts[E] - pts[D]) < 2.0:
@@ -104,4 +127,9 @@ def keypoints_from_stripe(
     if not bool(np.all(np.isfinite(found))):
         return None
     reach = max(cfg.min_shift_px, cfg.max_shift_share * float(np.linalg.norm(pts[E] - pts[D])))
-    return found if float(np.max(np.linalg.norm(found - pts, axis=1))) <= reach else None
+    if float(np.max(np.linalg.norm(found - pts, axis=1))) > reach:
+        return None
+    x1, y1, x2, y2 = roi
+    inside = np.minimum(found - np.array([x1, y1]), np.array([x2, y2]) - found)
+    complete = "apex_unseen" not in section.flags and float(inside.min()) >= cfg.edge_px
+    return StripeReading(found, complete)

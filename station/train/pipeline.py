@@ -405,7 +405,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             "wide_levels": list(SECOND_PASS_WIDE_LEVELS),
             "fallback_min_size_px": SECOND_PASS_MIN_SIZE_PX,
             "skip_plain_stripe": True,  # no window that sees only plain substrate (same detections, faster)
-            "stripe_keypoints": False,  # the networks' key points (on: the stripe's, 1.3 ms per image more)
+            "stripe_keypoints": False,  # the networks' key points (on: the stripe's, ~0.5 ms per image more)
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

@@ -23,7 +23,7 @@ def test_render_and_cascade_benches_time_real_work() -> None:
     assert render["pairs"] == 1 and render["cpu"]["median_ms"] > 1.0
     cascade = speed.bench_cascade(1, 32)
     assert cascade["images"] == 2 and cascade["image_size_px"] == [1280, 1024]
-    assert set(cascade["stages_wall"]) == {"pnet", "rnet", "onet", "lnet", "stripe"}
+    assert set(cascade["stages_wall"]) == {"pnet", "rnet", "onet", "keypoints"}
     assert cascade["wall"]["median_ms"] >= cascade["stages_wall"]["onet"]["median_ms"]
     assert cascade["machine"]["reference_ms"] > 0.0  # the host's speed beside the figures
     assert cascade["settings"]["wide_levels"] and cascade["settings"]["fallback_min_size_px"]
@@ -31,7 +31,7 @@ def test_render_and_cascade_benches_time_real_work() -> None:
     assert cascade["settings"]["stripe_keypoints"] is False  # the shipped default
     with_stripe = speed.bench_cascade(1, 32, stripe_keypoints=True)
     assert with_stripe["settings"]["stripe_keypoints"] is True
-    assert with_stripe["stages_cpu"]["stripe"]["median_ms"] > 0.0
+    assert with_stripe["stages_cpu"]["keypoints"]["median_ms"] > 0.0
 
 
 @pytest.mark.slow

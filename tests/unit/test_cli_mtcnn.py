@@ -179,7 +179,10 @@ def test_eval_with_stripe_keypoints_reports_them_and_the_networks_own(
     on = _run_json(["mtcnn", "eval", "--data", str(rendered), "--stripe-keypoints", "on", "--json"], capsys)
     assert off["stripe_keypoints"] is False and on["stripe_keypoints"] is True
     assert off["network_keypoint_error_px"] == off["keypoint_error_px"]  # off: the networks' points
-    assert on["network_keypoint_error_px"] == off["keypoint_error_px"]  # the same detections under it
+    # the stripe read from O-Net's points: L-Net ran for none of these beads (it runs where that fails)
+    onet = _run_json(["mtcnn", "eval", "--data", str(rendered), "--keypoint-passes", "--json"], capsys)
+    assert on["network_keypoint_error_px"] == onet["keypoint_error_px"]
+    assert onet["keypoint_error_px"] != off["keypoint_error_px"]
     assert on["keypoint_error_px"] != on["network_keypoint_error_px"]
     # the toes from the stripe: every one within a pixel, and the worst of them better than the networks'
     worst = {

@@ -175,6 +175,13 @@ def test_the_measurement_cascade_takes_cascade_jsons_measurement_settings(tmp_pa
     measuring = measurement_cascade(folder)
     assert measuring.thresholds == (0.6, 0.4, 0.4) and measuring.lnet is None  # no passes unless asked
     assert measurement_cascade(folder, keypoint_passes=(0.5,)).keypoint_passes == (0.5,)
+    # the stripe's key points: the detector's setting does not carry over, the measurement object's does
+    settings["stripe_keypoints"] = True
+    (folder / "cascade.json").write_text(json.dumps(settings))
+    assert Cascade(folder).stripe_keypoints and not measurement_cascade(folder).stripe_keypoints
+    settings["measurement"] = {"thresholds": [0.6, 0.4, 0.4], "stripe_keypoints": True}
+    (folder / "cascade.json").write_text(json.dumps(settings))
+    assert measurement_cascade(folder).stripe_keypoints
     settings["measurement"] = {"thresholds": [0.6, 0.4, 0.4], "factor": 0.5}
     (folder / "cascade.json").write_text(json.dumps(settings))
     with pytest.raises(StationError, match=r"cascade\.json: field 'measurement'"):

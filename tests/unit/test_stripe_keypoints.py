@@ -11,7 +11,12 @@ from simulators.optics import SectionConfig, pair_seed, render_random_section
 from simulators.optics.render import RenderedPair
 from station.errors import InputError
 from station.measure.mtcnn import Cascade, default_model_dir, read_settings
-from station.measure.stripe_keypoints import StripeKeypointSettings, keypoints_from_stripe
+from station.measure.stripe_keypoints import (
+    StripeKeypointSettings,
+    StripeReading,
+    keypoints_from_stripe,
+    read_stripe,
+)
 
 GLUES = ("white", "blue", "black")
 
@@ -68,12 +73,15 @@ def test_the_cascade_reports_the_stripe_points_and_keeps_the_networks() -> None:
     image = _pair(0).left
     truth, _, _ = _truth(_pair(0))
     plain = Cascade(stripe_keypoints=False).detect(image)
+    onet = Cascade(stripe_keypoints=False, keypoint_passes=()).detect(image)
     from_stripe = Cascade(stripe_keypoints=True).detect(image)
     assert len(plain) == len(from_stripe) >= 1
     assert plain[0].network_keypoints_px is None
     det = from_stripe[0]
     assert det.network_keypoints_px is not None and det.keypoints_px is not None
-    np.testing.assert_allclose(det.network_keypoints_px, plain[0].keypoints_px)
+    # read from O-Net's points: L-Net did not run for it
+    np.testing.assert_allclose(det.network_keypoints_px, onet[0].keypoints_px)
+    assert not np.allclose(onet[0].keypoints_px, plain[0].keypoints_px)
     assert not np.allclose(det.keypoints_px, det.network_keypoints_px)
     toes_stripe = np.linalg.norm(det.keypoints_px[1:] - truth[1:], axis=1)
     toes_net = np.linalg.norm(det.network_keypoints_px[1:] - truth[1:], axis=1)
@@ -117,3 +125,55 @@ def test_the_stereo_search_takes_the_stripe_points_too_and_the_bench_names_the_o
     assert detector.stripe_keypoints and "stripe key points on" in name
     plain, name = make_detector(None, fallback_sigma_px=1.5, seed=1)
     assert not plain.stripe_keypoints and name.endswith("models")
+
+
+def test_lnet_runs_only_where_the_stripe_cannot_be_read_whole_from_onets_points(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A detection whose stripe does not read whole from O-Net's points gets L-Net's passes and a second
+    read; where that shows no section either, L-Net's points stand as without the stage."""
+    import station.measure.mtcnn as mtcnn
+
+    image = _pair(1).left
+    onet = Cascade(stripe_keypoints=False, keypoint_passes=()).detect(image)[0].keypoints_px
+    plain = Cascade(stripe_keypoints=False).detect(image)[0]
+    assert onet is not None and plain.keypoints_px is not None
+    real = mtcnn.read_stripe
+    seeds: list[np.ndarray] = []
+
+    def incomplete_from_onet(
+        grey: np.ndarray, box: tuple[float, float, float, float], points: np.ndarray
+    ) -> StripeReading | None:
+        seeds.append(np.array(points))
+        reading = real(grey, box, points)
+        if reading is not None and np.allclose(points, onet):
+            return StripeReading(reading.points_px, complete=False)
+        return reading
+
+    monkeypatch.setattr(mtcnn, "read_stripe", incomplete_from_onet)
+    det = Cascade(stripe_keypoints=True).detect(image)[0]
+    assert len(seeds) == 2  # O-Net's points, then L-Net's
+    np.testing.assert_allclose(seeds[1], plain.keypoints_px)
+    assert det.network_keypoints_px is not None and det.keypoints_px is not None
+    np.testing.assert_allclose(det.network_keypoints_px, plain.keypoints_px)
+    assert not np.allclose(det.keypoints_px, plain.keypoints_px)
+
+    monkeypatch.setattr(mtcnn, "read_stripe", lambda *args: None)
+    unread = Cascade(stripe_keypoints=True).detect(image)[0]
+    assert unread.network_keypoints_px is None
+    assert unread.keypoints_px is not None
+    np.testing.assert_allclose(unread.keypoints_px, plain.keypoints_px)
+    np.testing.assert_allclose(unread.box_px, plain.box_px)
+    assert unread.regressed_box_px == plain.regressed_box_px
+
+
+def test_a_reading_cut_by_its_roi_is_incomplete() -> None:
+    truth, box, _ = _truth(_pair(0))
+    whole = read_stripe(_pair(0).left, box, truth)
+    assert whole is not None and whole.complete
+    # a box ending at the bead's middle, with no room beyond it: the section runs on out of the ROI
+    x1, y1, x2, y2 = box
+    short = (x1, y1, 0.5 * (x1 + x2), y2)
+    tight = StripeKeypointSettings(along=0.0, min_along_px=0.0, max_shift_share=1.0)
+    cut = read_stripe(_pair(0).left, short, truth, tight)
+    assert cut is not None and not cut.complete  # read, but not whole: L-Net then reads it again
