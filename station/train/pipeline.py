@@ -405,7 +405,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             "wide_levels": list(SECOND_PASS_WIDE_LEVELS),
             "fallback_min_size_px": SECOND_PASS_MIN_SIZE_PX,
             "skip_plain_stripe": True,  # no window that sees only plain substrate (same detections, faster)
-            "stripe_keypoints": False,  # the networks' key points (on: the stripe's, ~0.5 ms per image more)
+            "stripe_keypoints": True,  # the stripe's key points (stripe_keypoints.py), ~0.4 ms per image
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

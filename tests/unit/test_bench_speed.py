@@ -28,10 +28,10 @@ def test_render_and_cascade_benches_time_real_work() -> None:
     assert cascade["machine"]["reference_ms"] > 0.0  # the host's speed beside the figures
     assert cascade["settings"]["wide_levels"] and cascade["settings"]["fallback_min_size_px"]
     assert cascade["settings"]["skip_plain_stripe"] is True
-    assert cascade["settings"]["stripe_keypoints"] is False  # the shipped default
-    with_stripe = speed.bench_cascade(1, 32, stripe_keypoints=True)
-    assert with_stripe["settings"]["stripe_keypoints"] is True
-    assert with_stripe["stages_cpu"]["keypoints"]["median_ms"] > 0.0
+    assert cascade["settings"]["stripe_keypoints"] is True  # the shipped default
+    assert cascade["stages_cpu"]["keypoints"]["median_ms"] > 0.0
+    networks = speed.bench_cascade(1, 32, stripe_keypoints=False)
+    assert networks["settings"]["stripe_keypoints"] is False
 
 
 @pytest.mark.slow

@@ -76,7 +76,11 @@ def test_detect_prints_zero_based_boxes_and_five_landmarks_inside_the_image(
         assert list(doc) == ["detections"]
         width, height = truth["image_size"]
         for det in doc["detections"]:
-            assert sorted(det) == ["box", "landmarks", "score"]
+            # the shipped cascade reports the stripe's key points and the networks' beside them
+            assert sorted(det) in (
+                ["box", "landmarks", "score"],
+                ["box", "landmarks", "network_landmarks", "score"],
+            )
             x1, y1, x2, y2 = det["box"]
             assert 0.0 <= x1 < x2 <= width - 1 and 0.0 <= y1 < y2 <= height - 1
             assert 0.0 < det["score"] <= 1.0
@@ -175,12 +179,13 @@ def test_eval_echoes_the_plain_stripe_skip_and_finds_the_same_without_it(
 def test_eval_with_stripe_keypoints_reports_them_and_the_networks_own(
     rendered: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    off = _run_json(["mtcnn", "eval", "--data", str(rendered), "--json"], capsys)
-    on = _run_json(["mtcnn", "eval", "--data", str(rendered), "--stripe-keypoints", "on", "--json"], capsys)
+    off = _run_json(["mtcnn", "eval", "--data", str(rendered), "--stripe-keypoints", "off", "--json"], capsys)
+    on = _run_json(["mtcnn", "eval", "--data", str(rendered), "--json"], capsys)  # the shipped default
     assert off["stripe_keypoints"] is False and on["stripe_keypoints"] is True
     assert off["network_keypoint_error_px"] == off["keypoint_error_px"]  # off: the networks' points
     # the stripe read from O-Net's points: L-Net ran for none of these beads (it runs where that fails)
-    onet = _run_json(["mtcnn", "eval", "--data", str(rendered), "--keypoint-passes", "--json"], capsys)
+    onet_only = ["--keypoint-passes", "--stripe-keypoints", "off"]
+    onet = _run_json(["mtcnn", "eval", "--data", str(rendered), *onet_only, "--json"], capsys)
     assert on["network_keypoint_error_px"] == onet["keypoint_error_px"]
     assert onet["keypoint_error_px"] != off["keypoint_error_px"]
     assert on["keypoint_error_px"] != on["network_keypoint_error_px"]
@@ -189,7 +194,7 @@ def test_eval_with_stripe_keypoints_reports_them_and_the_networks_own(
         doc["stripe_keypoints"]: [doc["keypoint_error_px"][p]["max_px"] for p in "BCDE"] for doc in (on, off)
     }
     assert max(worst[True]) < 1.0 and max(worst[True]) < max(worst[False])
-    assert main(["mtcnn", "eval", "--data", str(rendered), "--stripe-keypoints", "on"]) == 0
+    assert main(["mtcnn", "eval", "--data", str(rendered)]) == 0
     out = capsys.readouterr().out
     assert "from the stripe" in out and "the networks' own key points" in out
 

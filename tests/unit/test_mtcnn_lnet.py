@@ -45,6 +45,7 @@ def _folder_with_lnet(tmp_path: Path, net: nn.Module, passes: list[float]) -> Pa
         shutil.copy(default_model_dir() / name, folder / name)
     settings = json.loads((folder / "cascade.json").read_text())
     settings["keypoint_passes"] = passes
+    settings["stripe_keypoints"] = False  # L-Net's points as the detections' (the stripe would replace them)
     (folder / "cascade.json").write_text(json.dumps(settings))
     export_onnx(net, "lnet", folder / "lnet.onnx")
     return folder
@@ -70,7 +71,7 @@ def test_patch_boxes_targets_and_decoding_are_inverse() -> None:
 
 
 def test_one_pass_moves_each_point_by_its_share_of_the_patch(tmp_path: Path, image: np.ndarray) -> None:
-    plain = Cascade(default_model_dir(), keypoint_passes=()).detect(image)
+    plain = Cascade(default_model_dir(), keypoint_passes=(), stripe_keypoints=False).detect(image)
     folder = _folder_with_lnet(tmp_path, ConstantLNet(0.6, 0.5), [0.5])
     cascade = Cascade(folder)
     assert cascade.lnet is not None and cascade.keypoint_passes == (0.5,)
@@ -86,13 +87,19 @@ def test_one_pass_moves_each_point_by_its_share_of_the_patch(tmp_path: Path, ima
 
 
 def test_passes_follow_one_another_and_none_leave_o_nets_points(tmp_path: Path, image: np.ndarray) -> None:
-    plain = Cascade(default_model_dir(), keypoint_passes=()).detect(image)[0].keypoints_px
+    plain = (
+        Cascade(default_model_dir(), keypoint_passes=(), stripe_keypoints=False).detect(image)[0].keypoints_px
+    )
     folder = _folder_with_lnet(tmp_path, ConstantLNet(0.5, 0.7), [0.5, 0.25])
     two = Cascade(folder).detect(image)[0].keypoints_px
     off = Cascade(folder, keypoint_passes=()).detect(image)[0].keypoints_px
     assert plain is not None and two is not None and off is not None
     np.testing.assert_array_equal(off, plain)  # no passes: MTCNN as published
-    box = Cascade(default_model_dir(), keypoint_passes=()).detect(image)[0].regressed_box_px
+    box = (
+        Cascade(default_model_dir(), keypoint_passes=(), stripe_keypoints=False)
+        .detect(image)[0]
+        .regressed_box_px
+    )
     assert box is not None
     side = max(box[2] - box[0], box[3] - box[1]) + 1
     shift = 0.2 * (round(0.5 * side) + round(0.25 * side))  # 0.7 - 0.5 of each pass's patch
@@ -100,7 +107,7 @@ def test_passes_follow_one_another_and_none_leave_o_nets_points(tmp_path: Path, 
 
 
 def test_detect_near_refines_its_points_the_same_way(tmp_path: Path, image: np.ndarray) -> None:
-    plain = Cascade(default_model_dir(), keypoint_passes=())
+    plain = Cascade(default_model_dir(), keypoint_passes=(), stripe_keypoints=False)
     shifted = Cascade(_folder_with_lnet(tmp_path, ConstantLNet(0.6, 0.5), [0.5]))
     det = plain.detect(image)[0]
     region = (det.box_px[0] - 40, det.box_px[1] - 40, det.box_px[2] + 40, det.box_px[3] + 40)
@@ -132,7 +139,9 @@ def test_a_folder_without_lnet_runs_the_published_cascade(tmp_path: Path, image:
     cascade = Cascade(folder)
     assert cascade.lnet is None and cascade.keypoint_passes == ()
     got = cascade.detect(image)[0].keypoints_px
-    want = Cascade(default_model_dir(), keypoint_passes=()).detect(image)[0].keypoints_px
+    want = (
+        Cascade(default_model_dir(), keypoint_passes=(), stripe_keypoints=False).detect(image)[0].keypoints_px
+    )
     assert got is not None and want is not None
     np.testing.assert_array_equal(got, want)
 

@@ -96,9 +96,9 @@ def test_the_cascade_reports_the_stripe_points_and_keeps_the_networks() -> None:
     assert "network_landmarks" not in plain[0].to_dict()
 
 
-def test_the_option_is_off_by_default_and_checked() -> None:
-    assert read_settings(default_model_dir())["stripe_keypoints"] is False
-    assert Cascade().stripe_keypoints is False and Cascade(stripe_keypoints=True).stripe_keypoints
+def test_the_option_is_on_in_the_shipped_settings_and_checked() -> None:
+    assert read_settings(default_model_dir())["stripe_keypoints"] is True
+    assert Cascade().stripe_keypoints is True and not Cascade(stripe_keypoints=False).stripe_keypoints
     with pytest.raises(InputError, match="stripe_keypoints"):
         Cascade(stripe_keypoints="yes")  # type: ignore[arg-type]
 
