@@ -91,13 +91,14 @@ def bench_cascade(
     """The MTCNN cascade on both images of ``count`` rendered pairs: per image and per stage, one thread.
 
     ``wall`` / ``cpu``: ``Cascade.detect`` with the folder's settings, L-Net passes included (the
-    measurement pipeline runs without them: ``measurement_cascade``, the ``lnet`` stage less). The stages
-    are timed as ``detect`` runs them (one integral image shared by the P-Net band levels and the
+    measurement pipeline runs without them and without the stripe's points: ``measurement_cascade``). The
+    stages are timed as ``detect`` runs them (one integral image shared by the P-Net band levels and the
     R-Net / O-Net crops):
     ``prep`` = stripe band + integral image, ``pnet`` = stage 1 (pyramid, P-Net, NMS), ``rnet``, ``onet``,
-    ``lnet`` = the L-Net passes over O-Net's key points (0 without L-Net), ``stripe`` = the detections
-    framed and their key points taken from the stripe (``stripe_keypoints``: the folder's default unless
-    given; off, this stage is only the framing, 0.06 ms).
+    ``keypoints`` = the detections' final key points and boxes (``Cascade.keypoints``): with
+    ``stripe_keypoints`` (the folder's default unless given) the stripe's, L-Net only where the stripe does
+    not read whole from O-Net's points; off, the L-Net passes over O-Net's points (framing alone, 0.06 ms,
+    without L-Net).
     ``detect_in``: the right image searched only where the left detection can appear (pipeline.py's
     epipolar region of the left box), as the pipeline does for every pair with a left detection.
     ``detect_near``: R-Net / O-Net alone on squares of the left box's size there (``stereo_near``).

@@ -65,11 +65,14 @@ breaks the stripe, so such a window cannot frame one, and it is most of every le
 sets (2,800 images) every detection, box and key point is the same with and without it, while P-Net hands
 R-Net a third fewer candidates.
 
-Not the published cascade: ``stripe_keypoints`` (``cascade.json``; off by default). Each detection's key
-points are taken from the laser stripe around it (stripe_keypoints.py: toes.py's section analysis in the
-image plane, seeded by the networks' points, which stay on the detection as ``network_keypoints_px``), and
-its box frames them. Why: the networks' points wander along the stripe (toe p95 6-10 px on the fresh sets),
-the stripe's toes do not (p95 under 3 px). It costs 1.3 ms per image, which is why it is off.
+Not the published cascade: ``stripe_keypoints`` (``cascade.json``; on in the shipped one, off in the
+measurement pipeline's). Each detection's key points are taken from the laser stripe around it
+(stripe_keypoints.py: toes.py's section analysis in the image plane, seeded by O-Net's points, which stay
+on the detection as ``network_keypoints_px``), and its box frames them; L-Net runs only for the detections
+whose stripe does not read whole from O-Net's points (``_stripe_first``). Why: the networks' points wander
+along the stripe (toe p95 4-13 px on the evaluation sets), the stripe's toes do not (p95 under 3.2 px). It
+costs about 0.5 ms per image. Bead boxes (``keypoint_box_margin_px``) with a key point off the image are
+dropped (``_keypoints_inside``), and so is a box whose stripe shows no section over a bead it does show.
 """
 
 from __future__ import annotations
@@ -112,7 +115,7 @@ from station.measure.mtcnn_boxes import (
     square_boxes,
 )
 from station.measure.onnx_tuning import HEADS_OUTPUT, softmax_model, tune_graph
-from station.measure.stripe_keypoints import StripeReading, read_stripe
+from station.measure.stripe_keypoints import StripeKeypointSettings, StripeReading, read_stripe
 
 STAGES = ("pnet", "rnet", "onet")
 DEFAULT_FACTOR = 0.709
@@ -128,6 +131,7 @@ NEAR_SHIFT = 0.25  # detect_near: the squares beside the central one are this ma
 # keypoint boxes: final boxes overlapping by more than this share of the smaller one are one bead (a laser
 # line crosses a seam once); on 300 rendered pairs 0.3 removed duplicates without losing a bead
 KEYPOINT_BOX_NMS = 0.3
+STRIPE_SETTINGS = StripeKeypointSettings()  # how the stripe around a detection is read (stripe_keypoints)
 
 
 _Cells = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # rows, cols, class values, box offsets
@@ -817,8 +821,12 @@ class Cascade:
         with their final key points: L-Net's passes over O-Net's points, then the boxes framed by them
         (``keypoint_box_margin_px``); with ``stripe_keypoints``, the stripe's points instead."""
         if not self.stripe_keypoints or points is None or points.shape[0] == 0:
-            return self._final(boxes, self.refine_keypoints(image, boxes, points, integral))
-        return self._stripe_first(image, boxes, points, integral)
+            found = self._final(boxes, self.refine_keypoints(image, boxes, points, integral))
+        else:
+            found = self._stripe_first(image, boxes, points, integral)
+        if self.keypoint_box_margin_px is None:
+            return found
+        return [det for det in found if _keypoints_inside(det, image.shape[1], image.shape[0])]
 
     def _stripe_first(
         self, image: np.ndarray, boxes: np.ndarray, points: np.ndarray, integral: np.ndarray | None
@@ -836,40 +844,58 @@ class Cascade:
         framed, rows = self._framed(boxes, points)
         grey = _grey(image)
         networks = {int(k): points[k] for k in rows}  # each bead's networks' points: O-Net's, or L-Net's
-        found: dict[int, np.ndarray | None] = {}
-        for k in networks:
-            reading = self._read_stripe(grey, framed[k], networks[k])
-            found[k] = reading.points_px if reading is not None and reading.complete else None
-        unread = np.array([k for k, f in found.items() if f is None], dtype=np.intp)
-        if unread.size and self.lnet is not None:
-            refined = self.refine_keypoints(image, boxes[unread], points[unread], integral)
-            assert refined is not None
-            reframed, _ = self._framed(boxes[unread], refined, merge=False)
-            for j, k in enumerate(unread.tolist()):
-                networks[k] = refined[j]
-                reading = self._read_stripe(grey, reframed[j], refined[j])
-                found[k] = None if reading is None else reading.points_px
+        first = {k: self._read_stripe(grey, framed[k], networks[k]) for k in networks}
+        found = {k: r.points_px for k, r in first.items() if r is not None and r.complete}
+        again = np.array([k for k in networks if k not in found], dtype=np.intp)
+        if again.size:
+            seeds, seed_boxes = points[again], framed[again]
+            readings = [first[int(k)] for k in again]
+            if self.lnet is not None:
+                refined = self.refine_keypoints(image, boxes[again], seeds, integral)
+                assert refined is not None
+                seeds = refined
+                seed_boxes, _ = self._framed(boxes[again], seeds, merge=False)
+                readings = [self._read_stripe(grey, b, p) for b, p in zip(seed_boxes, seeds, strict=True)]
+            for j, k in enumerate(again.tolist()):
+                networks[k] = seeds[j]
+                reading = readings[j]
+                if reading is None or not reading.complete:
+                    # a box short of a tall bead's crown (black glue) or of a long flank: the ROI widened
+                    reading = self._read_stripe(grey, seed_boxes[j], seeds[j], wider=True) or reading
+                if reading is not None:
+                    found[k] = reading.points_px
         final = np.array(framed[rows], dtype=np.float64)  # 1-based boxes with O-Net's scores
         kp = np.array(points[rows], dtype=np.float64)
         for i, k in enumerate(rows.tolist()):
-            hit = found[k]
+            hit = found.get(k)
             kp[i] = networks[k] if hit is None else hit
             final[i, :4] = self._frame_box(kp[i], final[i, :4])
         keep = nms(final, final[:, 4], KEYPOINT_BOX_NMS, "Min")  # highest score first
+        # a box whose stripe shows no section, overlapping one whose stripe shows the bead, frames a part
+        # of that bead's stripe again (ten sets: one such box, no true bead)
+        read = [i for i in keep if int(rows[i]) in found]
+        keep = np.array(
+            [i for i in keep if int(rows[i]) in found or not any(_overlap(final[i], final[j]) for j in read)],
+            dtype=np.intp,
+        )
         regressed = self.keypoint_box_margin_px is not None
         return [
             replace(
                 det,
                 regressed_box_px=_box_0based(boxes[k]) if regressed else None,
-                network_keypoints_px=None if found[k] is None else networks[k].astype(np.float64),
+                network_keypoints_px=None if k not in found else networks[k].astype(np.float64),
             )
             for k, det in zip(rows[keep].tolist(), _detections(final, kp, keep), strict=True)
         ]
 
-    def _read_stripe(self, grey: np.ndarray, box: np.ndarray, points: np.ndarray) -> StripeReading | None:
-        """The stripe around one detection (``box``: 1-based) read from ``points`` (stripe_keypoints.py)."""
+    def _read_stripe(
+        self, grey: np.ndarray, box: np.ndarray, points: np.ndarray, wider: bool = False
+    ) -> StripeReading | None:
+        """The stripe around one detection (``box``: 1-based) read from ``points`` (stripe_keypoints.py);
+        ``wider``: in the wider ROI of ``StripeKeypointSettings.wider``."""
         x1, y1, x2, y2 = (float(v) - 1.0 for v in box[:4])
-        return read_stripe(grey, (x1, y1, x2, y2), np.asarray(points, dtype=np.float64))
+        settings = STRIPE_SETTINGS.wider() if wider else STRIPE_SETTINGS
+        return read_stripe(grey, (x1, y1, x2, y2), np.asarray(points, dtype=np.float64), settings)
 
     def _frame_box(self, points: np.ndarray, box: np.ndarray) -> np.ndarray:
         """The 1-based box framing ``points`` (``keypoint_box_margin_px``); ``box`` without a margin."""
@@ -925,6 +951,24 @@ def measurement_cascade(model_dir: Path | str | None = None, **settings: Any) ->
         **settings,
     }
     return Cascade(folder, **options)
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two boxes (x1, y1, x2, y2, inclusive) share a pixel."""
+    return bool(min(a[2], b[2]) >= max(a[0], b[0]) and min(a[3], b[3]) >= max(a[1], b[1]))
+
+
+def _keypoints_inside(det: Detection, width: int, height: int) -> bool:
+    """Whether every key point lies on the image (its pixels' area, 0-based).
+
+    Why: a bead box frames its key points, which are where the stripe is seen. Points off the image frame
+    no bead this image shows: on ten evaluation sets (4,838 detections) the four such detections were each a
+    second box beside a found bead, reaching 96-142 px beyond the image's edge; no true bead had one.
+    """
+    if det.keypoints_px is None:
+        return True
+    x, y = det.keypoints_px[:, 0], det.keypoints_px[:, 1]
+    return bool(x.min() >= -0.5 and y.min() >= -0.5 and x.max() <= width - 0.5 and y.max() <= height - 0.5)
 
 
 def _box_0based(row: np.ndarray) -> tuple[float, float, float, float]:

@@ -9,10 +9,12 @@ apex (the farthest point from the chord D-E, fitted) from them to a fraction of 
 
 The image is read as a section in the image plane: s along the network's toe line D-E, h across it towards
 its apex, both in pixels scaled by ``MM_PER_PX`` so toes.py's rules (gap lengths, ghost drops, reaches)
-read as they do along the stripe in the laser plane. It needs no calibration: the substrate's stripe is a
-straight line in the image, the toes are where the stripe leaves it, and projection keeps both. The apex is
-the image's farthest point from D-E. Along a flat crown that is ill-conditioned (a matter of microns of
-height), and the apex's p95 stays at 5-7 px on the fresh sets (docs/mtcnn-training.md).
+read as they do along the stripe in the laser plane. The toes need no calibration: the substrate's stripe
+is a straight line in the image, the toes are where the stripe leaves it, and projection keeps both. The
+apex is the image's farthest point from D-E, which projection does not keep: along a flat crown the true
+apex is a matter of microns of height, the laser plane's perspective moves the image's farthest point by
+up to 17 px on the renderer's noise-free profiles, and the apex's p95 stays at 4.6-6.7 px on the
+evaluation sets (docs/mtcnn-training.md).
 
 Not MTCNN as published (the networks' points stay on the detection as ``network_keypoints_px``). A box
 where the stripe shows no section keeps the networks' points.
@@ -52,7 +54,15 @@ class StripeKeypointSettings:
     # a reading is incomplete (``StripeReading.complete``) with a point this near the ROI's edge (the
     # section may go on beyond it) or without the crown (``apex_unseen``): better seeds may read it whole
     edge_px: float = 2.0
+    # the ROI of a second reading where the first is not whole (``wider``): a box short of a tall black
+    # bead's crown (16 px of a 41 px bead) or of a long flank
+    wider_along: float = 0.6
+    wider_across: float = 2.0
     toes: ToeSettings = field(default_factory=ToeSettings)
+
+    def wider(self) -> StripeKeypointSettings:
+        """These settings with the wider ROI."""
+        return replace(self, along=self.wider_along, across=self.wider_across)
 
 
 @dataclass(frozen=True)

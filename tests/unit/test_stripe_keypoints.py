@@ -142,10 +142,13 @@ def test_lnet_runs_only_where_the_stripe_cannot_be_read_whole_from_onets_points(
     seeds: list[np.ndarray] = []
 
     def incomplete_from_onet(
-        grey: np.ndarray, box: tuple[float, float, float, float], points: np.ndarray
+        grey: np.ndarray,
+        box: tuple[float, float, float, float],
+        points: np.ndarray,
+        settings: StripeKeypointSettings | None = None,
     ) -> StripeReading | None:
         seeds.append(np.array(points))
-        reading = real(grey, box, points)
+        reading = real(grey, box, points, settings)
         if reading is not None and np.allclose(points, onet):
             return StripeReading(reading.points_px, complete=False)
         return reading
@@ -177,3 +180,100 @@ def test_a_reading_cut_by_its_roi_is_incomplete() -> None:
     tight = StripeKeypointSettings(along=0.0, min_along_px=0.0, max_shift_share=1.0)
     cut = read_stripe(_pair(0).left, short, truth, tight)
     assert cut is not None and not cut.complete  # read, but not whole: L-Net then reads it again
+
+
+def test_a_reading_not_whole_from_lnets_points_is_read_again_in_the_wider_roi(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import station.measure.mtcnn as mtcnn
+
+    image = _pair(1).left
+    real = mtcnn.read_stripe
+    asked: list[StripeKeypointSettings | None] = []
+
+    def narrow_incomplete(
+        grey: np.ndarray,
+        box: tuple[float, float, float, float],
+        points: np.ndarray,
+        settings: StripeKeypointSettings | None = None,
+    ) -> StripeReading | None:
+        asked.append(settings)
+        reading = real(grey, box, points, settings)
+        if reading is not None and settings is not None and settings.across < 1.0:
+            return StripeReading(reading.points_px, complete=False)
+        return reading
+
+    monkeypatch.setattr(mtcnn, "read_stripe", narrow_incomplete)
+    det = Cascade(stripe_keypoints=True).detect(image)[0]
+    wide = StripeKeypointSettings().wider()
+    assert [s.across if s else None for s in asked] == [0.15, 0.15, wide.across]  # O-Net, L-Net, wider
+    assert wide.along > StripeKeypointSettings().along
+    lnet = Cascade(stripe_keypoints=False).detect(image)[0]
+    assert det.network_keypoints_px is not None and lnet.keypoints_px is not None
+    np.testing.assert_allclose(det.network_keypoints_px, lnet.keypoints_px)
+    want = real(image, lnet.box_px, lnet.keypoints_px, wide)  # L-Net's box frames L-Net's points
+    assert want is not None and det.keypoints_px is not None
+    np.testing.assert_allclose(det.keypoints_px, want.points_px)
+
+
+def test_a_detection_with_key_points_off_the_image_is_dropped() -> None:
+    """A bead box frames its key points, which are stripe pixels: points off the image frame no bead."""
+    import cv2
+
+    for stripe in (False, True):
+        cascade = Cascade(stripe_keypoints=stripe)
+        image = cascade.prepare(_pair(0).left)
+        integral = cv2.integral(image)
+        boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
+        boxes, points = cascade.stage3(image, boxes, integral)
+        assert points is not None and len(boxes) >= 1
+        kept = cascade.keypoints(image, boxes, points, integral)
+        beside = points[:1].copy()
+        beside[0, :, 0] -= beside[0, :, 0].min() + 40.0  # the same bead's shape, 40 px off the left edge
+        row = boxes[:1].copy()
+        row[0, 4] = 0.5 * boxes[0, 4]
+        more = cascade.keypoints(image, np.vstack([boxes, row]), np.concatenate([points, beside]), integral)
+        assert len(more) == len(kept)
+        np.testing.assert_allclose(more[0].box_px, kept[0].box_px)
+
+
+def test_a_box_whose_stripe_shows_nothing_beside_a_read_bead_is_dropped(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """One seam crosses the laser line once: a second box over a part of a bead the stripe shows, whose own
+    stripe shows no section, frames that bead's stripe again. Apart from it, it stands."""
+    import cv2
+
+    import station.measure.mtcnn as mtcnn
+
+    cascade = Cascade(stripe_keypoints=True)
+    image = cascade.prepare(_pair(0).left)
+    integral = cv2.integral(image)
+    boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
+    boxes, points = cascade.stage3(image, boxes, integral)
+    assert points is not None and len(boxes) == 1
+    real = mtcnn.read_stripe
+    second: list[np.ndarray] = []
+
+    def unread_second(
+        grey: np.ndarray,
+        box: tuple[float, float, float, float],
+        seeds: np.ndarray,
+        settings: StripeKeypointSettings | None = None,
+    ) -> StripeReading | None:
+        if any(np.allclose(seeds, p, atol=30.0) and not np.allclose(seeds, points[0]) for p in second):
+            return None
+        return real(grey, box, seeds, settings)
+
+    monkeypatch.setattr(mtcnn, "read_stripe", unread_second)
+    for shift_share, kept in ((0.85, 1), (3.0, 2)):  # a share of the bead's length: overlapping, then apart
+        length = float(np.ptp(points[0, :, 0]))
+        other = points[:1].copy()
+        other[0, :, 0] += shift_share * length
+        second[:] = [other[0]]
+        row = boxes[:1].copy()
+        row[0, [0, 2]] += shift_share * length
+        row[0, 4] = 0.5 * boxes[0, 4]
+        found = cascade.keypoints(image, np.vstack([boxes, row]), np.concatenate([points, other]), integral)
+        assert len(found) == kept
+        assert found[0].network_keypoints_px is not None  # the bead, read from the stripe, comes first
