@@ -188,6 +188,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
         "fallback_min_size_px": None,
         "skip_plain_stripe": False,
         "stripe_keypoints": False,
+        "stripe_rescue_threshold": None,
         "measurement": {},
     }
     path = model_dir / SETTINGS_FILE
@@ -211,6 +212,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             "fallback_min_size_px",
             "skip_plain_stripe",
             "stripe_keypoints",
+            "stripe_rescue_threshold",
             "measurement",
         )
         settings.update({k: doc[k] for k in keys if k in doc})
@@ -350,6 +352,7 @@ class Cascade:
         fallback_min_size_px: float | None = None,
         skip_plain_stripe: bool | None = None,
         stripe_keypoints: bool | None = None,
+        stripe_rescue_threshold: float | None = None,
     ) -> None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         defaults = read_settings(folder)
@@ -373,6 +376,17 @@ class Cascade:
         from_stripe = defaults["stripe_keypoints"] if stripe_keypoints is None else stripe_keypoints
         if not isinstance(from_stripe, bool):
             raise InputError(f"stripe_keypoints must be true or false, got {from_stripe!r}")
+        rescue = (
+            defaults["stripe_rescue_threshold"]
+            if stripe_rescue_threshold is None
+            else stripe_rescue_threshold
+        )
+        if rescue is not None and not (
+            isinstance(rescue, int | float) and not isinstance(rescue, bool) and 0.0 <= float(rescue) <= 1.0
+        ):
+            raise InputError(
+                f"stripe_rescue_threshold must be null or an O-Net score in [0, 1], got {rescue!r}"
+            )
         if not all(isinstance(v, int | float) and 0.05 <= float(v) <= 1.0 for v in passes):
             raise InputError(f"keypoint_passes must be shares of the box side in [0.05, 1], got {passes}")
         if kp_margin is not None and not 0.0 <= float(kp_margin) <= 50.0:
@@ -425,6 +439,8 @@ class Cascade:
         self.skip_plain_stripe = skip_plain and stripe_band
         # key points from the stripe of the image (stripe_keypoints.py) where it shows the section
         self.stripe_keypoints = from_stripe
+        # where nothing passes O-Net: its boxes down to this score, if their stripe shows a bead (None: off)
+        self.stripe_rescue_threshold = None if rescue is None else float(rescue)
         t1 = self.thresholds[0]
         self._logit_cut = math.log(t1 / (1.0 - t1)) - LOGIT_MARGIN if 0.0 < t1 < 1.0 else -math.inf
         self.last_band: StripeBand | None = None  # the band the last stage1 used (None: whole image)
@@ -657,16 +673,21 @@ class Cascade:
         return np.column_stack([square_boxes(regress(kept, reg, plus_one=True)), score])
 
     def stage3(
-        self, image: np.ndarray, boxes: np.ndarray, integral: np.ndarray | None = None
+        self,
+        image: np.ndarray,
+        boxes: np.ndarray,
+        integral: np.ndarray | None = None,
+        threshold: float | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """O-Net on one batch of 48 x 48 crops -> final boxes (N x 5, 1-based) and key points (N x 5 x 2)."""
+        """O-Net on one batch of 48 x 48 crops -> final boxes (N x 5, 1-based) and key points (N x 5 x 2);
+        ``threshold``: O-Net's score threshold instead of the third of ``thresholds``."""
         if boxes.shape[0] == 0:
             return np.zeros((0, 5)), (np.zeros((0, 5, 2)) if self.onet.has_landmarks else None)
         fixed = fix_boxes(boxes[:, :4])
         out = self.onet.run(normalise(crop_patches(image, fixed, 48, integral)))
         prob, reg = out[0], out[1]
         score = prob[:, 1]
-        keep = score > self.thresholds[2]
+        keep = score > (self.thresholds[2] if threshold is None else threshold)
         kept, score, reg = fixed[keep], score[keep], reg[keep]
         points: np.ndarray | None = None
         if self.onet.has_landmarks:
@@ -800,15 +821,46 @@ class Cascade:
         self, image: np.ndarray, band: StripeBand | bool | None, window_px: tuple[float, float] | None = None
     ) -> list[Detection]:
         integral = cv2.integral(image)  # shared: banded pyramid levels and the R-Net / O-Net crops
-        boxes = self.stage2(image, self.stage1(image, band, integral, window_px), integral)
-        boxes, points = self.stage3(image, boxes, integral)
+        candidates = self.stage2(image, self.stage1(image, band, integral, window_px), integral)
+        boxes, points = self.stage3(image, candidates, integral)
         # nothing framed: smaller and wider windows, along the stripe (a frame without one, black or flat,
         # has no bead for them to find, and would pay 75 ms for the whole image's scan)
         stripe_seen = self.last_band is not None or not self.stripe_band
         if boxes.shape[0] == 0 and self.has_second_pass and stripe_seen:
-            found = self.stage1(image, self.last_band, integral, window_px, second=True)
-            boxes, points = self.stage3(image, self.stage2(image, found, integral), integral)
-        return self.keypoints(image, boxes, points, integral)
+            found = self.stage2(
+                image, self.stage1(image, self.last_band, integral, window_px, second=True), integral
+            )
+            boxes, points = self.stage3(image, found, integral)
+            candidates = np.vstack([candidates, found])
+        detections = self.keypoints(image, boxes, points, integral)
+        if (
+            detections
+            or self.stripe_rescue_threshold is None
+            or not self.stripe_keypoints
+            or not candidates.size
+        ):
+            return detections
+        return self._stripe_rescue(image, candidates, integral)
+
+    def _stripe_rescue(
+        self, image: np.ndarray, candidates: np.ndarray, integral: np.ndarray
+    ) -> list[Detection]:
+        """Where nothing passes O-Net: R-Net's boxes that O-Net scores down to ``stripe_rescue_threshold``,
+        kept only where the stripe around them shows a bead's section.
+
+        Why: O-Net scores small flat beads (2-4 mm wide, 0.3-0.7 mm high: 45-65 x 10-13 px) 0.02-0.21, under
+        its threshold, and they were 12 of the 21 misses on ten sets. The stripe is evidence of its own: on
+        those sets every box so rescued whose stripe showed a section framed a bead (9 of them, IoU
+        0.8-0.98), and every box on a frame without a bead (7) or on the wrong part of one showed none.
+        """
+        boxes, points = self.stage3(image, candidates, integral, threshold=self.stripe_rescue_threshold)
+        if points is None:
+            return []
+        return [
+            det
+            for det in self.keypoints(image, boxes, points, integral)
+            if det.network_keypoints_px is not None
+        ]
 
     def keypoints(
         self,

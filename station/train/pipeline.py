@@ -405,7 +405,9 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             "wide_levels": list(SECOND_PASS_WIDE_LEVELS),
             "fallback_min_size_px": SECOND_PASS_MIN_SIZE_PX,
             "skip_plain_stripe": True,  # no window that sees only plain substrate (same detections, faster)
-            "stripe_keypoints": True,  # the stripe's key points (stripe_keypoints.py), ~0.4 ms per image
+            "stripe_keypoints": True,  # the stripe's key points (stripe_keypoints.py), ~0.5 ms per image
+            # where nothing passes O-Net: its boxes down to this score whose stripe shows a bead
+            "stripe_rescue_threshold": 0.02,
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

@@ -277,3 +277,36 @@ def test_a_box_whose_stripe_shows_nothing_beside_a_read_bead_is_dropped(
         found = cascade.keypoints(image, np.vstack([boxes, row]), np.concatenate([points, other]), integral)
         assert len(found) == kept
         assert found[0].network_keypoints_px is not None  # the bead, read from the stripe, comes first
+
+
+def test_where_nothing_passes_onet_a_box_counts_only_if_its_stripe_shows_a_bead() -> None:
+    """The stripe rescue: a small flat bead O-Net scores 0.21 (under its 0.25) is found where its stripe
+    shows the section; a frame without a bead, where O-Net scores a box 0.12, stays empty."""
+    import cv2
+
+    from station.train.samples import iou
+
+    flat = render_random_section(pair_seed(1030000, 52))  # a 4.3 x 0.74 mm blue bead, 83 x 13 px
+    truth = np.asarray(flat.truth["bbox_left_px"], dtype=np.float64)
+    assert Cascade(stripe_keypoints=False).detect(flat.left) == []  # the networks alone miss it
+    assert Cascade(stripe_rescue_threshold=0.5).detect(flat.left) == []  # O-Net's score is under 0.5
+    found = Cascade().detect(flat.left)
+    assert len(found) == 1 and found[0].score < 0.25 and found[0].network_keypoints_px is not None
+    assert iou(truth, np.asarray([found[0].box_px]))[0] > 0.8
+
+    empty = render_random_section(pair_seed(1040000, 77))
+    assert not empty.truth["bead_present"]
+    cascade = Cascade()
+    image = cascade.prepare(empty.left)
+    integral = cv2.integral(image)
+    boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
+    low, _ = cascade.stage3(image, boxes, integral, threshold=cascade.stripe_rescue_threshold)
+    assert len(low) >= 1  # O-Net would take a box at the rescue's threshold ...
+    assert cascade.detect(empty.left) == []  # ... but its stripe shows no bead
+
+
+def test_the_rescue_threshold_is_checked() -> None:
+    assert read_settings(default_model_dir())["stripe_rescue_threshold"] == 0.02
+    for bad in (-0.1, 1.5, "low", True):
+        with pytest.raises(InputError, match="stripe_rescue_threshold"):
+            Cascade(stripe_rescue_threshold=bad)  # type: ignore[arg-type]
