@@ -191,6 +191,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
         "skip_plain_stripe": False,
         "stripe_keypoints": False,
         "stripe_rescue_threshold": None,
+        "stripe_unread_min_score": 0.0,
         "measurement": {},
     }
     path = model_dir / SETTINGS_FILE
@@ -215,6 +216,7 @@ def read_settings(model_dir: Path) -> dict[str, Any]:
             "skip_plain_stripe",
             "stripe_keypoints",
             "stripe_rescue_threshold",
+            "stripe_unread_min_score",
             "measurement",
         )
         settings.update({k: doc[k] for k in keys if k in doc})
@@ -355,6 +357,7 @@ class Cascade:
         skip_plain_stripe: bool | None = None,
         stripe_keypoints: bool | None = None,
         stripe_rescue_threshold: float | None = None,
+        stripe_unread_min_score: float | None = None,
     ) -> None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         defaults = read_settings(folder)
@@ -389,6 +392,17 @@ class Cascade:
             raise InputError(
                 f"stripe_rescue_threshold must be null or an O-Net score in [0, 1], got {rescue!r}"
             )
+        unread_min = (
+            defaults["stripe_unread_min_score"]
+            if stripe_unread_min_score is None
+            else stripe_unread_min_score
+        )
+        if not (
+            isinstance(unread_min, int | float)
+            and not isinstance(unread_min, bool)
+            and 0.0 <= unread_min <= 1.0
+        ):
+            raise InputError(f"stripe_unread_min_score must be an O-Net score in [0, 1], got {unread_min!r}")
         if not all(isinstance(v, int | float) and 0.05 <= float(v) <= 1.0 for v in passes):
             raise InputError(f"keypoint_passes must be shares of the box side in [0.05, 1], got {passes}")
         if kp_margin is not None and not 0.0 <= float(kp_margin) <= 50.0:
@@ -443,6 +457,8 @@ class Cascade:
         self.stripe_keypoints = from_stripe
         # where nothing passes O-Net: its boxes down to this score, if their stripe shows a bead (None: off)
         self.stripe_rescue_threshold = None if rescue is None else float(rescue)
+        # ... and a detection whose stripe shows no section counts from this O-Net score up
+        self.stripe_unread_min_score = float(unread_min)
         t1 = self.thresholds[0]
         self._logit_cut = math.log(t1 / (1.0 - t1)) - LOGIT_MARGIN if 0.0 < t1 < 1.0 else -math.inf
         self.last_band: StripeBand | None = None  # the band the last stage1 used (None: whole image)
@@ -926,12 +942,15 @@ class Cascade:
             final[i, :4] = self._frame_box(kp[i], final[i, :4])
         keep = nms(final, final[:, 4], KEYPOINT_BOX_NMS, "Min")  # highest score first
         # a box whose stripe shows no section, overlapping one whose stripe shows the bead, frames a part
-        # of that bead's stripe again (ten sets: one such box, no true bead)
+        # of that bead's stripe again (ten sets: one such box, no true bead); one that overlaps none counts
+        # only from O-Net's ``stripe_unread_min_score`` up: the stripe is evidence of its own (thirteen
+        # sets: 9 of 18 such false detections scored under 0.8, and 1 of 33 such true beads, 0.69)
         read = [i for i in keep if int(rows[i]) in found]
         keep = np.array(
             [i for i in keep if int(rows[i]) in found or not any(_overlap(final[i], final[j]) for j in read)],
             dtype=np.intp,
         )
+        keep = keep[[int(rows[i]) in found or final[i, 4] >= self.stripe_unread_min_score for i in keep]]
         regressed = self.keypoint_box_margin_px is not None
         return [
             replace(

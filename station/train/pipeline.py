@@ -408,6 +408,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             "stripe_keypoints": True,  # the stripe's key points (stripe_keypoints.py), ~0.5 ms per image
             # where nothing passes O-Net: its boxes down to this score whose stripe shows a bead
             "stripe_rescue_threshold": 0.02,
+            "stripe_unread_min_score": 0.8,  # ... and where it shows none, O-Net must score the box this high
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

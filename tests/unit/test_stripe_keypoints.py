@@ -241,12 +241,13 @@ def test_a_box_whose_stripe_shows_nothing_beside_a_read_bead_is_dropped(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """One seam crosses the laser line once: a second box over a part of a bead the stripe shows, whose own
-    stripe shows no section, frames that bead's stripe again. Apart from it, it stands."""
+    stripe shows no section, frames that bead's stripe again. Apart from it, it stands (if O-Net is sure
+    enough of it: ``stripe_unread_min_score``, off here and tested below)."""
     import cv2
 
     import station.measure.mtcnn as mtcnn
 
-    cascade = Cascade(stripe_keypoints=True)
+    cascade = Cascade(stripe_keypoints=True, stripe_unread_min_score=0.0)
     image = cascade.prepare(_pair(0).left)
     integral = cv2.integral(image)
     boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
@@ -310,3 +311,20 @@ def test_the_rescue_threshold_is_checked() -> None:
     for bad in (-0.1, 1.5, "low", True):
         with pytest.raises(InputError, match="stripe_rescue_threshold"):
             Cascade(stripe_rescue_threshold=bad)  # type: ignore[arg-type]
+
+
+def test_a_box_whose_stripe_shows_no_section_needs_a_surer_onet(monkeypatch: pytest.MonkeyPatch) -> None:
+    import station.measure.mtcnn as mtcnn
+
+    image = _pair(0).left
+    monkeypatch.setattr(mtcnn, "read_stripe", lambda *args: None)  # no stripe reads anywhere
+    best = Cascade(stripe_unread_min_score=0.0).detect(image)
+    assert len(best) == 1 and best[0].network_keypoints_px is None
+    score = best[0].score
+    assert Cascade(stripe_unread_min_score=min(1.0, score + 1e-6)).detect(image) == []
+    assert len(Cascade(stripe_unread_min_score=score).detect(image)) == 1
+    assert len(Cascade(stripe_keypoints=False, stripe_unread_min_score=1.0).detect(image)) == 1  # stage off
+    assert read_settings(default_model_dir())["stripe_unread_min_score"] == 0.8
+    for bad in (-0.1, 1.5, "high", True):
+        with pytest.raises(InputError, match="stripe_unread_min_score"):
+            Cascade(stripe_unread_min_score=bad)  # type: ignore[arg-type]
