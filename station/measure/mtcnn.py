@@ -74,7 +74,7 @@ along the stripe (toe p95 4-13 px on the evaluation sets), the stripe's toes do 
 costs about 0.5 ms per image. Bead boxes (``keypoint_box_margin_px``) with a key point off the image are
 dropped (``_keypoints_inside``), and so is a box whose stripe shows no section over a bead it does show.
 Where nothing passes O-Net, its boxes down to ``stripe_rescue_threshold`` count if their stripe shows a bead
-(``_stripe_rescue``).
+(``_stripe_rescue``); where the stripe shows no section, O-Net must score a box ``stripe_unread_min_score``.
 """
 
 from __future__ import annotations
