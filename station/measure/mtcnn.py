@@ -134,6 +134,7 @@ NEAR_SHIFT = 0.25  # detect_near: the squares beside the central one are this ma
 # line crosses a seam once); on 300 rendered pairs 0.3 removed duplicates without losing a bead
 KEYPOINT_BOX_NMS = 0.3
 STRIPE_SETTINGS = StripeKeypointSettings()  # how the stripe around a detection is read (stripe_keypoints)
+STRIPE_WIDER = STRIPE_SETTINGS.wider()  # ... where the first readings are not whole
 
 
 _Cells = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # rows, cols, class values, box offsets
@@ -901,15 +902,16 @@ class Cascade:
     def _stripe_first(
         self, image: np.ndarray, boxes: np.ndarray, points: np.ndarray, integral: np.ndarray | None
     ) -> list[Detection]:
-        """The key points from the stripe, seeded by O-Net's; L-Net first only where that reading fails.
+        """The key points from the stripe, read from O-Net's; L-Net only where that reading is not whole.
 
-        Why: L-Net's two passes over every detection cost about 1 ms an image; seeded by O-Net's points the
-        stripe reads 95 % of the detections whole (in the ROI, crown seen: ``StripeReading.complete``), and
-        their points are those L-Net's seeds give (median within 0.1 px, eight evaluation sets). For the
-        rest (mostly a box O-Net left short of a long dim flank, or of a tall black bead's crown) L-Net's
-        points reach further, and the stripe is read again from them; where it still shows no section,
-        L-Net's points stand, as without the stage. Boxes framing one bead's points are then merged as
-        ``_final`` merges them.
+        Why: L-Net's two passes over every detection cost about 1 ms an image; from O-Net's points the
+        stripe reads 95 % of the detections whole (in the ROI, crown seen: ``StripeReading.complete``), with
+        the key points L-Net's seeds give (medians within 0.05 px, eight evaluation sets). For the rest
+        (mostly a box O-Net left short of a long dim flank, or of a tall black bead's crown) L-Net's points
+        reach further: the stripe is read again from them, and where that is not whole either, once more
+        in the wider ROI. Where no reading shows a section, L-Net's points stand, as without the stage.
+        Boxes framing one bead's points are then merged as ``_final`` merges them, and the boxes whose
+        stripe shows no section are judged (below).
         """
         framed, rows = self._framed(boxes, points)
         grey = _grey(image)
@@ -934,12 +936,8 @@ class Cascade:
                     reading = self._read_stripe(grey, seed_boxes[j], seeds[j], wider=True) or reading
                 if reading is not None:
                     found[k] = reading.points_px
-        final = np.array(framed[rows], dtype=np.float64)  # 1-based boxes with O-Net's scores
-        kp = np.array(points[rows], dtype=np.float64)
-        for i, k in enumerate(rows.tolist()):
-            hit = found.get(k)
-            kp[i] = networks[k] if hit is None else hit
-            final[i, :4] = self._frame_box(kp[i], final[i, :4])
+        kp = np.array([found.get(int(k), networks[int(k)]) for k in rows], dtype=np.float64)
+        final, _ = self._framed(framed[rows], kp, merge=False)  # 1-based, O-Net's scores
         keep = nms(final, final[:, 4], KEYPOINT_BOX_NMS, "Min")  # highest score first
         # a box whose stripe shows no section, overlapping one whose stripe shows the bead, frames a part
         # of that bead's stripe again (ten sets: one such box, no true bead); one that overlaps none counts
@@ -967,15 +965,8 @@ class Cascade:
         """The stripe around one detection (``box``: 1-based) read from ``points`` (stripe_keypoints.py);
         ``wider``: in the wider ROI of ``StripeKeypointSettings.wider``."""
         x1, y1, x2, y2 = (float(v) - 1.0 for v in box[:4])
-        settings = STRIPE_SETTINGS.wider() if wider else STRIPE_SETTINGS
+        settings = STRIPE_WIDER if wider else STRIPE_SETTINGS
         return read_stripe(grey, (x1, y1, x2, y2), np.asarray(points, dtype=np.float64), settings)
-
-    def _frame_box(self, points: np.ndarray, box: np.ndarray) -> np.ndarray:
-        """The 1-based box framing ``points`` (``keypoint_box_margin_px``); ``box`` without a margin."""
-        if self.keypoint_box_margin_px is None:
-            return box
-        margin = self.keypoint_box_margin_px
-        return np.concatenate([points.min(axis=0) - margin, points.max(axis=0) + margin]) + 1.0
 
     def refine_keypoints(
         self,
