@@ -13,7 +13,7 @@ read as they do along the stripe in the laser plane. The toes need no calibratio
 is a straight line in the image, the toes are where the stripe leaves it, and projection keeps both. The
 apex is the image's farthest point from D-E, which projection does not keep: along a flat crown the true
 apex is a matter of microns of height, the laser plane's perspective moves the image's farthest point by
-up to 17 px on the renderer's noise-free profiles, and the apex's p95 stays at 4.6-6.7 px on the
+up to 17 px on the renderer's noise-free profiles, and the apex's p95 stays at 4.2-6.7 px on the
 evaluation sets (docs/mtcnn-training.md).
 
 Not MTCNN as published (the networks' points stay on the detection as ``network_keypoints_px``). A box
