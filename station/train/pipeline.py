@@ -68,6 +68,9 @@ Renderer = Callable[[int], RenderedPairLike]
 # 930000 / 951000 and fresh set 980000, docs/mtcnn-training.md): the models do not depend on it
 SECOND_PASS_WIDE_LEVELS = (3.0, 100.0)
 SECOND_PASS_MIN_SIZE_PX = 20.0
+# what the measurement pipeline's cascade sets differently (measurement_cascade): R/O thresholds 0.4 and no
+# L-Net passes (its toes come from the stripe; the lower thresholds measured one section fewer per bench)
+MEASUREMENT_SETTINGS: dict[str, Any] = {"thresholds": [0.6, 0.4, 0.4], "keypoint_passes": []}
 
 
 @dataclass
@@ -409,6 +412,7 @@ def train_cascade(config: TrainConfig, render: Renderer | None = None) -> dict[s
             # where nothing passes O-Net: its boxes down to this score whose stripe shows a bead
             "stripe_rescue_threshold": 0.02,
             "stripe_unread_min_score": 0.8,  # ... and where it shows none, O-Net must score the box this high
+            "measurement": MEASUREMENT_SETTINGS,
         }
         (models_dir / "cascade.json").write_text(json.dumps(settings, indent=2) + "\n")
         metrics: dict[str, Any] = {}

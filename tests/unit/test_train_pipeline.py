@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from station.measure.mtcnn import Cascade
+from station.measure.mtcnn import Cascade, default_model_dir, measurement_cascade
 from station.train.pipeline import TrainConfig, train_cascade
 from station.train.samples import squared_truth_box
 
@@ -88,6 +88,11 @@ def test_train_cascade_smoke_writes_a_model_folder_the_cascade_runs(
     assert doc["held_out"] == {}
     assert doc["stages"]["lnet"]["samples"] == 3 * 8 and doc["stages"]["lnet"]["val"] > 0
     assert doc["cascade"]["keypoint_passes"] == [0.4, 0.2]
+    # the settings file has every key the shipped one has, and the same measurement cascade
+    written = json.loads((config.out_dir / "cascade.json").read_text())
+    shipped = json.loads((default_model_dir() / "cascade.json").read_text())
+    assert set(written) == set(shipped) and written["measurement"] == shipped["measurement"]
+    assert measurement_cascade(config.out_dir).thresholds == (0.6, 0.4, 0.4)
     cascade = Cascade(config.out_dir)
     assert cascade.lnet is not None and cascade.keypoint_passes == (0.4, 0.2)
     assert cascade.channels == 1
