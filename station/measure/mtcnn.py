@@ -75,6 +75,8 @@ costs about 0.5 ms per image. Bead boxes (``keypoint_box_margin_px``) with a key
 dropped (``_keypoints_inside``), and so is a box whose stripe shows no section over a bead it does show.
 Where nothing passes O-Net, its boxes down to ``stripe_rescue_threshold`` count if their stripe shows a bead
 (``_stripe_rescue``); where the stripe shows no section, O-Net must score a box ``stripe_unread_min_score``.
+``detect`` bounds what R-Net and O-Net read (``MAX_RNET_INPUT``, ``MAX_ONET_INPUT``), far above a stripe
+frame's counts.
 """
 
 from __future__ import annotations
@@ -133,6 +135,9 @@ NEAR_SHIFT = 0.25  # detect_near: the squares beside the central one are this ma
 # keypoint boxes: final boxes overlapping by more than this share of the smaller one are one bead (a laser
 # line crosses a seam once); on 300 rendered pairs 0.3 removed duplicates without losing a bead
 KEYPOINT_BOX_NMS = 0.3
+# detect's bounds on the boxes R-Net and O-Net read (``_stage2_capped``): far above a stripe frame's counts
+MAX_RNET_INPUT = 400
+MAX_ONET_INPUT = 100
 STRIPE_SETTINGS = StripeKeypointSettings()  # how the stripe around a detection is read (stripe_keypoints)
 STRIPE_WIDER = STRIPE_SETTINGS.wider()  # ... where the first readings are not whole
 
@@ -679,6 +684,19 @@ class Cascade:
         prob = self.pnet.softmax(np.concatenate(logits, axis=0))[:, 1]
         return np.split(prob, np.cumsum([len(v) for v in logits])[:-1])
 
+    def _stage2_capped(self, image: np.ndarray, boxes: np.ndarray, integral: np.ndarray) -> np.ndarray:
+        """R-Net on at most MAX_RNET_INPUT of P-Net's boxes, O-Net's input at most MAX_ONET_INPUT boxes, the
+        best scored of each.
+
+        Why: every wait has a deadline. A frame that is not a laser stripe (32 full-height bright bars) gave
+        P-Net 6,620 boxes, R-Net 2,733, and took 2.5 s; rendered stripe frames give at most 193 and 12
+        (two evaluation sets, 1,200 images), so the caps bound that frame and change no other.
+        """
+        if boxes.shape[0] > MAX_RNET_INPUT:
+            boxes = boxes[np.argsort(-boxes[:, 4], kind="stable")[:MAX_RNET_INPUT]]
+        found = self.stage2(image, boxes, integral)
+        return found[:MAX_ONET_INPUT]  # stage2's NMS order: highest score first
+
     def stage2(self, image: np.ndarray, boxes: np.ndarray, integral: np.ndarray | None = None) -> np.ndarray:
         """R-Net on one batch of 24 x 24 crops -> regressed, squared boxes (N x 5, 1-based, not yet fixed)."""
         if boxes.shape[0] == 0:
@@ -840,13 +858,13 @@ class Cascade:
         self, image: np.ndarray, band: StripeBand | bool | None, window_px: tuple[float, float] | None = None
     ) -> list[Detection]:
         integral = cv2.integral(image)  # shared: banded pyramid levels and the R-Net / O-Net crops
-        candidates = self.stage2(image, self.stage1(image, band, integral, window_px), integral)
+        candidates = self._stage2_capped(image, self.stage1(image, band, integral, window_px), integral)
         boxes, points = self.stage3(image, candidates, integral)
         # nothing framed: smaller and wider windows, along the stripe (a frame without one, black or flat,
         # has no bead for them to find, and would pay 75 ms for the whole image's scan)
         stripe_seen = self.last_band is not None or not self.stripe_band
         if boxes.shape[0] == 0 and self.has_second_pass and stripe_seen:
-            found = self.stage2(
+            found = self._stage2_capped(
                 image, self.stage1(image, self.last_band, integral, window_px, second=True), integral
             )
             boxes, points = self.stage3(image, found, integral)

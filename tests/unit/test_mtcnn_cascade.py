@@ -265,3 +265,37 @@ def test_keypoint_boxes_frame_the_landmarks_with_the_margin_and_merge_duplicates
     assert Cascade(constant_mono).keypoint_box_margin_px is None
     with pytest.raises(InputError, match="keypoint_box_margin_px"):
         Cascade(constant_mono, keypoint_box_margin_px=-1.0)
+
+
+def test_detect_bounds_the_boxes_rnet_and_onet_read(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A frame that is no laser stripe (full-height bright bars) gives P-Net thousands of boxes: R-Net and
+    O-Net read only the best scored, so the frame costs a bounded time; a stripe frame is not touched."""
+    from simulators.optics import render_random_section
+
+    bars = np.tile((np.arange(1280) % 40 < 3).astype(np.uint8) * 255, (1024, 1))
+    cascade = mtcnn.Cascade()
+    seen: dict[str, list[int]] = {"rnet": [], "onet": []}
+    stage2, stage3 = mtcnn.Cascade.stage2, mtcnn.Cascade.stage3
+
+    def count2(
+        self: mtcnn.Cascade, image: np.ndarray, boxes: np.ndarray, *a: object, **k: object
+    ) -> np.ndarray:
+        seen["rnet"].append(len(boxes))
+        return stage2(self, image, boxes, *a, **k)  # type: ignore[arg-type]
+
+    def count3(self: mtcnn.Cascade, image: np.ndarray, boxes: np.ndarray, *a: object, **k: object) -> object:
+        seen["onet"].append(len(boxes))
+        return stage3(self, image, boxes, *a, **k)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(mtcnn.Cascade, "stage2", count2)
+    monkeypatch.setattr(mtcnn.Cascade, "stage3", count3)
+    cascade.detect(bars)
+    assert max(seen["rnet"]) == mtcnn.MAX_RNET_INPUT  # P-Net found more than the cap
+    assert max(seen["onet"]) <= mtcnn.MAX_ONET_INPUT
+    image = render_random_section(20261213).left
+    capped = cascade.detect(image)
+    monkeypatch.setattr(mtcnn, "MAX_RNET_INPUT", 10**6)
+    monkeypatch.setattr(mtcnn, "MAX_ONET_INPUT", 10**6)
+    uncapped = cascade.detect(image)
+    assert len(capped) == len(uncapped) >= 1
+    np.testing.assert_array_equal(capped[0].box_px, uncapped[0].box_px)
