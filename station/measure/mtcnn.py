@@ -690,7 +690,7 @@ class Cascade:
 
         Why: every wait has a deadline. A frame that is not a laser stripe (32 full-height bright bars) gave
         P-Net 6,620 boxes, R-Net 2,733, and took 2.5 s; rendered stripe frames give at most 193 and 12
-        (two evaluation sets, 1,200 images), so the caps bound that frame and change no other.
+        (1,200 images), and the sixteen evaluation sets (9,600 images) keep every detection and key point.
         """
         if boxes.shape[0] > MAX_RNET_INPUT:
             boxes = boxes[np.argsort(-boxes[:, 4], kind="stable")[:MAX_RNET_INPUT]]
