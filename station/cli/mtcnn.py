@@ -1,8 +1,9 @@
 """``station mtcnn detect|eval``: run the bead cascade on one image, or score it on a rendered dataset.
 
 ``detect`` prints ``{"detections": [{"box": [x1, y1, x2, y2], "score": s, "landmarks": [[x, y], ...]}]}``
-in 0-based pixels (landmarks only when the O-Net has a landmark head; with ``--stripe-keypoints on`` the
-landmarks are the stripe's and ``network_landmarks`` the networks'). The image is read with OpenCV (BGR)
+in 0-based pixels (landmarks only when the O-Net has a landmark head; where they come from the stripe,
+the bead models' default, ``network_landmarks`` holds the networks'; ``--stripe-keypoints off`` reports the
+networks' alone). The image is read with OpenCV (BGR)
 and converted to RGB for 3-channel models (the original face weights), to grey for 1-channel models (ours).
 ``eval`` reports recall and precision at IoU 0.5, key-point error per point and time per image on a folder
 written by ``station sim render``. The cascade and onnxruntime are imported inside the handlers.

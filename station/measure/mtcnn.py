@@ -387,28 +387,19 @@ class Cascade:
         from_stripe = defaults["stripe_keypoints"] if stripe_keypoints is None else stripe_keypoints
         if not isinstance(from_stripe, bool):
             raise InputError(f"stripe_keypoints must be true or false, got {from_stripe!r}")
-        rescue = (
+        rescue = _onet_score(
             defaults["stripe_rescue_threshold"]
             if stripe_rescue_threshold is None
-            else stripe_rescue_threshold
+            else stripe_rescue_threshold,
+            "stripe_rescue_threshold",
+            nullable=True,
         )
-        if rescue is not None and not (
-            isinstance(rescue, int | float) and not isinstance(rescue, bool) and 0.0 <= float(rescue) <= 1.0
-        ):
-            raise InputError(
-                f"stripe_rescue_threshold must be null or an O-Net score in [0, 1], got {rescue!r}"
-            )
-        unread_min = (
+        unread_min = _onet_score(
             defaults["stripe_unread_min_score"]
             if stripe_unread_min_score is None
-            else stripe_unread_min_score
+            else stripe_unread_min_score,
+            "stripe_unread_min_score",
         )
-        if not (
-            isinstance(unread_min, int | float)
-            and not isinstance(unread_min, bool)
-            and 0.0 <= unread_min <= 1.0
-        ):
-            raise InputError(f"stripe_unread_min_score must be an O-Net score in [0, 1], got {unread_min!r}")
         if not all(isinstance(v, int | float) and 0.05 <= float(v) <= 1.0 for v in passes):
             raise InputError(f"keypoint_passes must be shares of the box side in [0.05, 1], got {passes}")
         if kp_margin is not None and not 0.0 <= float(kp_margin) <= 50.0:
@@ -462,9 +453,9 @@ class Cascade:
         # key points from the stripe of the image (stripe_keypoints.py) where it shows the section
         self.stripe_keypoints = from_stripe
         # where nothing passes O-Net: its boxes down to this score, if their stripe shows a bead (None: off)
-        self.stripe_rescue_threshold = None if rescue is None else float(rescue)
+        self.stripe_rescue_threshold = rescue
         # ... and a detection whose stripe shows no section counts from this O-Net score up
-        self.stripe_unread_min_score = float(unread_min)
+        self.stripe_unread_min_score = 0.0 if unread_min is None else unread_min
         t1 = self.thresholds[0]
         self._logit_cut = math.log(t1 / (1.0 - t1)) - LOGIT_MARGIN if 0.0 < t1 < 1.0 else -math.inf
         self.last_band: StripeBand | None = None  # the band the last stage1 used (None: whole image)
@@ -963,10 +954,17 @@ class Cascade:
         # sets: 9 of 18 such false detections scored under 0.8, and 1 of 33 such true beads, 0.69)
         read = [i for i in keep if int(rows[i]) in found]
         keep = np.array(
-            [i for i in keep if int(rows[i]) in found or not any(_overlap(final[i], final[j]) for j in read)],
+            [
+                i
+                for i in keep
+                if int(rows[i]) in found
+                or (
+                    final[i, 4] >= self.stripe_unread_min_score
+                    and not any(_overlap(final[i], final[j]) for j in read)
+                )
+            ],
             dtype=np.intp,
         )
-        keep = keep[[int(rows[i]) in found or final[i, 4] >= self.stripe_unread_min_score for i in keep]]
         regressed = self.keypoint_box_margin_px is not None
         return [
             replace(
@@ -1033,6 +1031,16 @@ def measurement_cascade(model_dir: Path | str | None = None, **settings: Any) ->
         **settings,
     }
     return Cascade(folder, **options)
+
+
+def _onet_score(value: Any, name: str, nullable: bool = False) -> float | None:
+    """A setting that is an O-Net score in [0, 1] (or null where ``nullable``), as a float."""
+    if value is None and nullable:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 <= float(value) <= 1.0:
+        expected = "null or an O-Net score in [0, 1]" if nullable else "an O-Net score in [0, 1]"
+        raise InputError(f"{name} must be {expected}, got {value!r}")
+    return float(value)
 
 
 def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
