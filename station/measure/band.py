@@ -7,7 +7,8 @@ P-Net only on the pyramid rows and columns whose windows can reach the span foun
 The search is cheap (about 1 ms on a 1280 x 1024 image). The image is reduced to groups of 4 columns (a
 group is lit when any of its columns is), so a steep stripe narrower than a group is not lost. A pixel counts
 as stripe when it and the pixel below it are above the noise floor (background median + ``sigma_k`` robust
-sigmas, at least ``min_contrast_grey`` above the background), which drops single-pixel speckle; and only
+sigmas, at least ``min_contrast_grey`` above the background, capped near the background's upper tail where
+the background is mottled rather than noisy: ``stripe_threshold``), which drops single-pixel speckle; and only
 when the next group, row or diagonal neighbour is stripe too, which drops small isolated glints (a stripe
 runs on in some direction). The span is that of the remaining pixels.
 
@@ -58,22 +59,63 @@ BLOCK_PX = 16  # columns per block of the per-column row spans (``StripeBand.blo
 @dataclass(frozen=True)
 class BandSettings:
     sigma_k: float = 8.0  # noise floor: background median + this many robust sigmas ...
-    min_contrast_grey: float = 20.0  # ... but at least this far above the background
+    min_contrast_grey: float = 20.0  # ... but at least this far above the background ...
+    tail_pct: float | None = 99.0  # ... and not far above this percentile (stripe_threshold; None: no cap)
     min_pixels: int = 6  # fewer stripe pixels (of the 4-column groups) than this: no stripe
     sample_step_px: int = 8  # background statistics from every 8th row and column
 
 
-def noise_floor(image: NDArray[np.uint8], settings: BandSettings) -> tuple[float, float]:
-    """Background median and robust sigma (1.4826 MAD) of a sparse sample, from its grey histogram."""
+def _sample_histogram(image: NDArray[np.uint8], settings: BandSettings) -> NDArray[np.float64]:
     step = settings.sample_step_px
-    hist = np.bincount(image[::step, ::step].ravel(), minlength=256).astype(np.float64)
+    return np.bincount(image[::step, ::step].ravel(), minlength=256).astype(np.float64)
+
+
+def _median_and_sigma(hist: NDArray[np.float64]) -> tuple[float, float]:
     half = 0.5 * hist.sum()
     median = int(np.searchsorted(np.cumsum(hist), half))
-    grey = np.arange(256)
-    dev = np.abs(grey - median)
+    dev = np.abs(np.arange(256) - median)
     dev_hist = np.bincount(dev, weights=hist, minlength=256)
     mad = int(np.searchsorted(np.cumsum(dev_hist), half))
     return float(median), max(1.4826 * mad, 0.5)
+
+
+def noise_floor(image: NDArray[np.uint8], settings: BandSettings) -> tuple[float, float]:
+    """Background median and robust sigma (1.4826 MAD) of a sparse sample, from its grey histogram."""
+    return _median_and_sigma(_sample_histogram(image, settings))
+
+
+def pixel_noise(image: NDArray[np.uint8], settings: BandSettings) -> float | None:
+    """The pixel-to-pixel noise sigma, from the sample points' differences to their right neighbours
+    (mean |difference| x sqrt(pi) / 2, exact for Gaussian noise); None for an image one pixel wide."""
+    step = settings.sample_step_px
+    left = image[::step, : image.shape[1] - 1 : step]
+    if left.size == 0:
+        return None
+    right = image[::step, 1::step][:, : left.shape[1]]
+    return float(np.abs(left.astype(np.int16) - right).mean()) * math.sqrt(math.pi) / 2.0
+
+
+def stripe_threshold(image: NDArray[np.uint8], settings: BandSettings) -> float:
+    """The grey a stripe pixel must exceed: the background median + max(``sigma_k`` robust sigmas,
+    ``min_contrast_grey``), but no more than the background's ``tail_pct`` percentile + max(``sigma_k``
+    pixel-noise sigmas, ``min_contrast_grey``), and never less than the median + ``min_contrast_grey``.
+
+    Why the cap: the robust sigma measures how the whole background varies, and an unevenly lit or
+    textured one varies smoothly by far more than its pixels do. On such a frame (a black bead on a bright,
+    mottled substrate: median 37, MAD 12, pixel noise 1.2 grey) the median + 8 sigmas was 179 grey and found
+    26 column groups of a stripe that crosses the whole image, so P-Net never saw the bead. Pixel noise
+    (independent from pixel to pixel) keeps the robust sigma: its tail lies near the median + 2.3 sigmas.
+    """
+    hist = _sample_histogram(image, settings)
+    median, sigma = _median_and_sigma(hist)
+    threshold = median + max(settings.sigma_k * sigma, settings.min_contrast_grey)
+    noise = pixel_noise(image, settings)
+    if noise is None or settings.tail_pct is None:
+        return threshold
+    cumulative = np.cumsum(hist)
+    tail = float(np.searchsorted(cumulative, settings.tail_pct / 100.0 * cumulative[-1]))
+    capped = tail + max(settings.sigma_k * noise, settings.min_contrast_grey)
+    return max(median + settings.min_contrast_grey, min(threshold, capped))
 
 
 def _group_any(above: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -96,9 +138,7 @@ def stripe_can_stand_out(image: NDArray[np.uint8], settings: BandSettings | None
     telling it from a dim stripe (which the cascade then looks for in the whole image, 40-110 ms) costs a
     sparse histogram instead of a whole-image scan that takes 0.2-1.2 s on such frames.
     """
-    cfg = settings or BandSettings()
-    median, sigma = noise_floor(image, cfg)
-    return median + max(cfg.sigma_k * sigma, cfg.min_contrast_grey) < 255.0
+    return stripe_threshold(image, settings or BandSettings()) < 255.0
 
 
 def find_stripe_band(image: NDArray[np.uint8], settings: BandSettings | None = None) -> StripeBand | None:
@@ -107,8 +147,7 @@ def find_stripe_band(image: NDArray[np.uint8], settings: BandSettings | None = N
     if image.ndim != 2 or image.shape[0] < 2 or image.shape[1] < 1 or image.dtype != np.uint8:
         raise ValueError(f"expected a uint8 mono H x W image with H >= 2, got {image.dtype} {image.shape}")
     height, width = image.shape
-    median, sigma = noise_floor(image, cfg)
-    threshold = median + max(cfg.sigma_k * sigma, cfg.min_contrast_grey)
+    threshold = stripe_threshold(image, cfg)
     if threshold >= 255.0:
         return None  # a saturated or very noisy frame: nothing can stand out (stripe_can_stand_out)
     # x > t is x > floor(t) for integer x: a uint8 comparison, 10x cheaper than numpy's float one

@@ -11,6 +11,7 @@ from station.measure.band import (
     StripeBand,
     find_stripe_band,
     noise_floor,
+    pixel_noise,
     stripe_can_stand_out,
 )
 
@@ -173,3 +174,32 @@ def test_only_a_frame_whose_noise_floor_reaches_full_scale_cannot_hold_a_stripe(
     dark_noise = np.clip(rng.normal(40, 15, (H, W)), 0, 255).astype(np.uint8)
     assert stripe_can_stand_out(dark_noise)  # 40 + 8 x 15 = 160: a bright stripe would stand out
     assert find_stripe_band(dark_noise) is None
+
+
+def test_a_mottled_background_does_not_hide_a_stripe_that_crosses_it() -> None:
+    """A smooth, unevenly lit background varies far more than its pixels do (rendered frame 0186 of set
+    1050000: MAD 12 grey, pixel noise 1.2): the median + 8 robust sigmas lay over most of the stripe, the
+    band held a piece of it, and P-Net never scanned the bead. The background's tail caps the threshold."""
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(13)
+    texture = gaussian_filter(rng.normal(0.0, 1.0, (H, W)), 10.0)
+    img = 37.0 + 16.0 * texture / texture.std() + rng.normal(0.0, 1.0, (H, W))
+    _draw_stripe(img, np.full(W, 124.0), peak=100.0)  # between sampled rows, as on a 1024-row frame
+    image = _u8(img)
+    _, sigma = noise_floor(image, BandSettings())
+    assert sigma > 12.0  # the mottling, not the pixels' noise
+    uncapped = find_stripe_band(image, BandSettings(tail_pct=None))
+    assert uncapped is None or uncapped.groups_used < 0.5 * W / 4
+    band = find_stripe_band(image)
+    assert band is not None
+    assert band.col0 <= 4 and band.col1 >= W - 5 and band.groups_used >= 0.9 * W / 4
+    assert 116 <= band.row0 <= 123 and 125 <= band.row1 <= 132
+
+
+def test_pixel_noise_is_the_sigma_of_independent_noise_and_ignores_smooth_light() -> None:
+    rng = np.random.default_rng(14)
+    ramp = np.linspace(20.0, 120.0, W)[None, :] + np.linspace(0.0, 60.0, H)[:, None]
+    noise = pixel_noise(_u8(ramp + rng.normal(0.0, 3.0, (H, W))), BandSettings())
+    assert noise is not None and noise == pytest.approx(3.0, rel=0.15)
+    assert pixel_noise(np.zeros((H, 1), np.uint8), BandSettings()) is None

@@ -16,7 +16,7 @@ import pytest
 
 from simulators.optics import SectionConfig, pair_seed, render_random_section
 from station.measure import mtcnn_boxes
-from station.measure.band import StripeBand, find_stripe_band
+from station.measure.band import BandSettings, StripeBand, find_stripe_band
 from station.measure.mtcnn import Cascade, default_model_dir, read_settings
 from station.measure.mtcnn_boxes import (
     area_level,
@@ -335,7 +335,7 @@ def test_stripe_pixels_lie_strictly_above_a_fractional_noise_floor(stripe_grey: 
     rng = np.random.default_rng(3)
     image = rng.choice(np.array([48, 50, 52], np.uint8), size=(120, 160), p=[0.3, 0.4, 0.3])
     image[60:63, 20:140] = stripe_grey  # noise floor: median 50 + 8 x 1.4826 x MAD 2 = 73.72
-    band = find_stripe_band(image)
+    band = find_stripe_band(image, BandSettings(tail_pct=None))  # the floor itself, not its tail's cap
     assert (band is not None) == found
     if band is not None:
         assert band.threshold_grey == pytest.approx(50 + 8 * 1.4826 * 2)

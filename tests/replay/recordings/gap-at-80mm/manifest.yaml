@@ -1,7 +1,7 @@
 format: glue-station-recording
 format_version: 1
-started_at: '2026-12-13T18:08:52.208+00:00'
-run_id: 2
+started_at: '2026-12-14T04:12:49.992+00:00'
+run_id: 3
 recipe:
   source: recipes/demo-replay.yaml
   sha256: e8231b216ea5379a4fe4b38f5d0b6525cab9939a95d36ba236eb64dec12112e7
@@ -28,13 +28,13 @@ config:
       robot:
         backend: ur
         params:
-          host: 127.0.6.86
+          host: 127.0.6.46
           model: ur5e
           frequency_hz: 500.0
       io_board:
         backend: serial
         params:
-          url: socket://127.0.0.1:45205
+          url: socket://127.0.0.1:43369
           timeout_s: 0.3
           max_attempts: 3
           heartbeat_ms: 100
@@ -42,7 +42,7 @@ config:
       camera:
         backend: net
         params:
-          url: tcp://127.0.0.1:42465
+          url: tcp://127.0.0.1:34903
           timeout_s: 5.0
     robot:
       model: ur5e
@@ -101,14 +101,14 @@ config:
       backend: ur
       class: drivers.ur:URRobot
       params:
-        host: 127.0.6.86
+        host: 127.0.6.46
         model: ur5e
         frequency_hz: 500.0
     io_board:
       backend: serial
       class: drivers.io_board:SerialIOBoard
       params:
-        url: socket://127.0.0.1:45205
+        url: socket://127.0.0.1:43369
         timeout_s: 0.3
         max_attempts: 3
         heartbeat_ms: 100
@@ -117,7 +117,7 @@ config:
       backend: net
       class: drivers.camera.net:NetStereoCamera
       params:
-        url: tcp://127.0.0.1:42465
+        url: tcp://127.0.0.1:34903
         timeout_s: 5.0
 calibration:
   stereo: calibration/stereo.yaml
