@@ -35,8 +35,11 @@ MAX_SECTIONS_PER_SEAM = 10_000
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
-Pose6 = Annotated[list[FiniteFloat], Field(min_length=6, max_length=6)]
+MAX_COORDINATE = 1.0e5  # mm (100 m) or rad: far past any cell; squares and norms of it stay finite
+# a coordinate of a point, pose or direction: a finite 1e300 would overflow the path's lengths to inf
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False)]
+Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+Pose6 = Annotated[list[Coordinate], Field(min_length=6, max_length=6)]
 Ident = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
 
 

@@ -72,6 +72,13 @@ def test_valid_recipe_resolves_sections_along_the_path_with_segment_overrides() 
         ),
         (lambda t: t.replace("speed_mm_s: 200", "speed_mm_s: -5"), 5, "motion.speed_mm_s", "greater than 0"),
         (lambda t: t.replace("[200, 0, 0]]", "[200, 0]]"), 16, "seams[0].path.points[1]", "at least 3"),
+        # finite but absurd: its square overflowed the path's length to inf (numpy warned, nothing refused)
+        (
+            lambda t: t.replace("[200, 0, 0]]", "[2.0e+300, 0, 0]]"),
+            16,
+            "seams[0].path.points[1][0]",
+            "less than or equal to 100000",
+        ),
     ],
 )
 def test_invalid_recipes_name_file_line_and_field(mutate, line, field, words) -> None:  # type: ignore[no-untyped-def]
