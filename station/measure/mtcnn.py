@@ -138,6 +138,8 @@ KEYPOINT_BOX_NMS = 0.3
 # detect's bounds on the boxes R-Net and O-Net read (``_stage2_capped``): far above a stripe frame's counts
 MAX_RNET_INPUT = 400
 MAX_ONET_INPUT = 100
+# two detections whose stripes read bead spans (B to C) sharing more than this are one bead: ``_span_overlap``
+BEAD_SPAN_OVERLAP_PX: float | None = 2.0
 STRIPE_SETTINGS = StripeKeypointSettings()  # how the stripe around a detection is read (stripe_keypoints)
 STRIPE_WIDER = STRIPE_SETTINGS.wider()  # ... where the first readings are not whole
 
@@ -952,14 +954,15 @@ class Cascade:
         # of that bead's stripe again (ten sets: one such box, no true bead); one that overlaps none counts
         # only from O-Net's ``stripe_unread_min_score`` up: the stripe is evidence of its own (thirteen
         # sets: 9 of 18 such false detections scored under 0.8, and 1 of 33 such true beads, 0.69)
-        read = [i for i in keep if int(rows[i]) in found]
+        read = _distinct_spans([i for i in keep if int(rows[i]) in found], kp)
         keep = np.array(
             [
                 i
                 for i in keep
-                if int(rows[i]) in found
+                if i in read
                 or (
-                    final[i, 4] >= self.stripe_unread_min_score
+                    int(rows[i]) not in found
+                    and final[i, 4] >= self.stripe_unread_min_score
                     and not any(_overlap(final[i], final[j]) for j in read)
                 )
             ],
@@ -1041,6 +1044,36 @@ def _onet_score(value: Any, name: str, nullable: bool = False) -> float | None:
         expected = "null or an O-Net score in [0, 1]" if nullable else "an O-Net score in [0, 1]"
         raise InputError(f"{name} must be {expected}, got {value!r}")
     return float(value)
+
+
+def _distinct_spans(order: list[int], points: np.ndarray) -> list[int]:
+    """The detections (indices into ``points``, N x 5 x 2, highest score first) whose stripe-read bead spans
+    share no more than BEAD_SPAN_OVERLAP_PX with a higher-scored one's.
+
+    Why: B and C are where the stripe leaves the substrate for the bead, so two beads' spans are disjoint; a
+    lower-scored box whose reading reaches into a found bead's span has read that bead's flank as the side
+    of a bead of its own (nineteen evaluation sets: four such second detections, each beside a found bead).
+    """
+    if BEAD_SPAN_OVERLAP_PX is None:
+        return order
+    kept: list[int] = []
+    for i in order:
+        if not any(_span_overlap_px(points[j], points[i]) > BEAD_SPAN_OVERLAP_PX for j in kept):
+            kept.append(i)
+    return kept
+
+
+def _span_overlap_px(first: np.ndarray, second: np.ndarray) -> float:
+    """How far (px) the B-C spans of two key-point sets (A..E, 5 x 2) overlap along the first's D -> E."""
+    d, e = first[3], first[4]
+    axis = e - d
+    length = float(np.hypot(axis[0], axis[1]))
+    if not length > 0.0:
+        return 0.0
+    axis = axis / length
+    a0, a1 = sorted(float((p - d) @ axis) for p in first[1:3])
+    b0, b1 = sorted(float((p - d) @ axis) for p in second[1:3])
+    return min(a1, b1) - max(a0, b0)
 
 
 def _overlap(a: np.ndarray, b: np.ndarray) -> bool:

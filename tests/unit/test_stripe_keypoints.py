@@ -280,6 +280,53 @@ def test_a_box_whose_stripe_shows_nothing_beside_a_read_bead_is_dropped(
         assert found[0].network_keypoints_px is not None  # the bead, read from the stripe, comes first
 
 
+def test_a_second_box_whose_stripe_reads_into_a_found_beads_span_is_dropped(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """B and C are where the stripe leaves the substrate for the bead, so two beads' spans are disjoint. A
+    lower-scored box beside a bead whose reading reaches into that bead's span (its flank read as the side
+    of a bead of its own) is dropped; one whose span is clear of it stands."""
+    import cv2
+
+    import station.measure.mtcnn as mtcnn
+
+    cascade = Cascade(stripe_keypoints=True, stripe_unread_min_score=0.0)
+    image = cascade.prepare(_pair(0).left)
+    integral = cv2.integral(image)
+    boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
+    boxes, points = cascade.stage3(image, boxes, integral)
+    assert points is not None and len(boxes) == 1
+    bead = cascade.keypoints(image, boxes, points, integral)[0].keypoints_px
+    assert bead is not None
+    span = float(bead[2, 0] - bead[1, 0])  # B left of C in this image
+    real = mtcnn.read_stripe
+    shift = [0.0]
+
+    def second_reads_a_section(
+        grey: np.ndarray,
+        box: tuple[float, float, float, float],
+        seeds: np.ndarray,
+        settings: StripeKeypointSettings | None = None,
+    ) -> StripeReading | None:
+        if np.allclose(seeds, points[0]):
+            return real(grey, box, seeds, settings)
+        moved = bead.copy()
+        moved[:, 0] -= shift[0]
+        return StripeReading(points_px=moved, complete=True)
+
+    monkeypatch.setattr(mtcnn, "read_stripe", second_reads_a_section)
+    for overlap_px, kept in ((6.0, 1), (-6.0, 2)):  # into the bead's span, then clear of it
+        shift[0] = span - overlap_px
+        other = points[:1].copy()
+        other[0, :, 0] -= 1.6 * span  # boxes apart: only the stripe's spans meet
+        row = boxes[:1].copy()
+        row[0, [0, 2]] -= 1.6 * span
+        row[0, 4] = 0.5 * boxes[0, 4]
+        found = cascade.keypoints(image, np.vstack([boxes, row]), np.concatenate([points, other]), integral)
+        assert len(found) == kept
+        np.testing.assert_allclose(found[0].keypoints_px, bead)  # the surer bead stands
+
+
 def test_where_nothing_passes_onet_a_box_counts_only_if_its_stripe_shows_a_bead() -> None:
     """The stripe rescue: a small flat bead O-Net scores 0.21 (under its 0.25) is found where its stripe
     shows the section; a frame without a bead, where O-Net scores a box 0.12, stays empty."""
