@@ -119,6 +119,7 @@ from station.measure.mtcnn_boxes import (
     square_boxes,
 )
 from station.measure.onnx_tuning import HEADS_OUTPUT, softmax_model, tune_graph
+from station.measure.stripe_bumps import bump_squares, stripe_bumps
 from station.measure.stripe_keypoints import StripeKeypointSettings, StripeReading, read_stripe
 
 STAGES = ("pnet", "rnet", "onet")
@@ -138,7 +139,9 @@ KEYPOINT_BOX_NMS = 0.3
 # detect's bounds on the boxes R-Net and O-Net read (``_stage2_capped``): far above a stripe frame's counts
 MAX_RNET_INPUT = 400
 MAX_ONET_INPUT = 100
-# two detections whose stripes read bead spans (B to C) sharing more than this are one bead: ``_span_overlap``
+# the bump rescue's squares O-Net reads at most (R-Net's best; two per bump, 5-10 a frame on the eval sets)
+MAX_BUMP_CANDIDATES = 20
+# detections whose stripes read bead spans (B to C) sharing more than this (px) are one bead (_distinct_spans)
 BEAD_SPAN_OVERLAP_PX: float | None = 2.0
 STRIPE_SETTINGS = StripeKeypointSettings()  # how the stripe around a detection is read (stripe_keypoints)
 STRIPE_WIDER = STRIPE_SETTINGS.wider()  # ... where the first readings are not whole
@@ -690,13 +693,20 @@ class Cascade:
         found = self.stage2(image, boxes, integral)
         return found[:MAX_ONET_INPUT]  # stage2's NMS order: highest score first
 
-    def stage2(self, image: np.ndarray, boxes: np.ndarray, integral: np.ndarray | None = None) -> np.ndarray:
-        """R-Net on one batch of 24 x 24 crops -> regressed, squared boxes (N x 5, 1-based, not yet fixed)."""
+    def stage2(
+        self,
+        image: np.ndarray,
+        boxes: np.ndarray,
+        integral: np.ndarray | None = None,
+        threshold: float | None = None,
+    ) -> np.ndarray:
+        """R-Net on one batch of 24 x 24 crops -> regressed, squared boxes (N x 5, 1-based, not yet fixed);
+        ``threshold``: R-Net's score threshold instead of the second of ``thresholds``."""
         if boxes.shape[0] == 0:
             return np.zeros((0, 5))
         prob, reg = self.rnet.run(normalise(crop_patches(image, boxes, 24, integral)))[:2]
         score = prob[:, 1]
-        keep = score > self.thresholds[1]
+        keep = score > (self.thresholds[1] if threshold is None else threshold)
         kept, score, reg = boxes[keep, :4], score[keep], reg[keep]
         order = nms(kept, score, 0.7, "Union")
         kept, score, reg = kept[order], score[order], reg[order]
@@ -863,14 +873,12 @@ class Cascade:
             boxes, points = self.stage3(image, found, integral)
             candidates = np.vstack([candidates, found])
         detections = self.keypoints(image, boxes, points, integral)
-        if (
-            detections
-            or self.stripe_rescue_threshold is None
-            or not self.stripe_keypoints
-            or not candidates.size
-        ):
+        if detections or self.stripe_rescue_threshold is None or not self.stripe_keypoints:
             return detections
-        return self._stripe_rescue(image, candidates, integral)
+        rescued = self._stripe_rescue(image, candidates, integral) if candidates.size else []
+        if rescued or self.last_band is None:
+            return rescued
+        return self._bump_rescue(image, integral, window_px)
 
     def _stripe_rescue(
         self, image: np.ndarray, candidates: np.ndarray, integral: np.ndarray
@@ -891,6 +899,29 @@ class Cascade:
             for det in self.keypoints(image, boxes, points, integral)
             if det.network_keypoints_px is not None
         ]
+
+    def _bump_rescue(
+        self, image: np.ndarray, integral: np.ndarray, window_px: tuple[float, float] | None = None
+    ) -> list[Detection]:
+        """Where even the rescue finds nothing: squares on the places the stripe leaves its line
+        (stripe_bumps.py), regressed by R-Net whatever its score and judged as the rescue judges;
+        ``window_px`` (smallest, largest side) keeps the squares of a bead of a known size, as in detect_in.
+
+        Why: the beads the networks miss most are tiny (0.7-3.3 mm wide, 0.2-0.7 mm high): no P-Net window
+        frames them, yet O-Net scores a square on one 0.6-0.98. On twenty-two evaluation sets this found 14
+        of the 39 beads missed, with no false detection. Only images where nothing else is found pay (about
+        a quarter: frames without a bead), about 1.2 ms each: +0.04 ms at the median, +0.3 ms on average.
+        """
+        assert self.last_band is not None
+        squares = bump_squares(stripe_bumps(_grey(image), self.last_band))
+        if window_px is not None:
+            side = squares[:, 2] - squares[:, 0] + 1.0
+            squares = squares[(side >= window_px[0]) & (side <= window_px[1])]
+        if not squares.size:
+            return []
+        squares[:, :4] = fix_boxes(squares[:, :4])
+        regressed = self.stage2(image, squares, integral, threshold=0.0)[:MAX_BUMP_CANDIDATES]
+        return self._stripe_rescue(image, regressed, integral)
 
     def keypoints(
         self,

@@ -242,7 +242,18 @@ def test_wide_levels_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureF
     cv2.imwrite(str(image), render_random_section(pair_seed(930000, 171), glue=None).right)
     assert len(_run_json(["mtcnn", "detect", str(image), "--json"], capsys)["detections"]) == 1
     off = _run_json(
-        ["mtcnn", "detect", str(image), "--wide-levels", "--fallback-min-size", "0", "--json"], capsys
+        [
+            "mtcnn",
+            "detect",
+            str(image),
+            "--wide-levels",
+            "--fallback-min-size",
+            "0",
+            "--stripe-keypoints",
+            "off",
+            "--json",
+        ],
+        capsys,
     )
     assert off["detections"] == []
 

@@ -54,7 +54,10 @@ def test_a_flat_bead_no_square_window_frames_is_found_by_the_wide_pass() -> None
     # tuning set 930000 item 171: a 4.6 x 0.8 mm white bead, 80 x 13 px in the right image
     pair = render_random_section(pair_seed(930000, 171), glue=None)
     truth = np.asarray(pair.truth["bbox_right_px"])
-    assert Cascade(wide_levels=[], fallback_min_size_px=0).detect(pair.right) == []
+    # without the second pass (and the rescues, which would find it from the stripe: tested elsewhere)
+    first_only = Cascade(wide_levels=[], fallback_min_size_px=0)
+    first_only.stripe_rescue_threshold = None
+    assert first_only.detect(pair.right) == []
     found = Cascade(wide_levels=[3.0, 100.0], fallback_min_size_px=0).detect(pair.right)
     assert len(found) == 1
     assert iou(truth, np.asarray([found[0].box_px]))[0] >= 0.8

@@ -337,7 +337,6 @@ def test_where_nothing_passes_onet_a_box_counts_only_if_its_stripe_shows_a_bead(
     flat = render_random_section(pair_seed(1030000, 52))  # a 4.3 x 0.74 mm blue bead, 83 x 13 px
     truth = np.asarray(flat.truth["bbox_left_px"], dtype=np.float64)
     assert Cascade(stripe_keypoints=False).detect(flat.left) == []  # the networks alone miss it
-    assert Cascade(stripe_rescue_threshold=0.5).detect(flat.left) == []  # O-Net's score is under 0.5
     found = Cascade().detect(flat.left)
     assert len(found) == 1 and found[0].score < 0.25 and found[0].network_keypoints_px is not None
     assert iou(truth, np.asarray([found[0].box_px]))[0] > 0.8
@@ -351,6 +350,25 @@ def test_where_nothing_passes_onet_a_box_counts_only_if_its_stripe_shows_a_bead(
     low, _ = cascade.stage3(image, boxes, integral, threshold=cascade.stripe_rescue_threshold)
     assert len(low) >= 1  # O-Net would take a box at the rescue's threshold ...
     assert cascade.detect(empty.left) == []  # ... but its stripe shows no bead
+
+
+@pytest.mark.parametrize(("item", "image"), [(17, "left"), (48, "left"), (149, "right")])
+def test_where_nothing_else_is_found_squares_on_the_stripes_bumps_find_a_tiny_bead(
+    monkeypatch: pytest.MonkeyPatch, item: int, image: str
+) -> None:
+    """The bump rescue: beads of 0.7 x 0.27, 0.9 x 0.37 and 2.1 x 0.5 mm (20-43 x 10 px; white, black, blue)
+    that no P-Net window frames are found from squares on where the stripe leaves its line."""
+    import station.measure.mtcnn as mtcnn
+    from station.train.samples import iou
+
+    pair = render_random_section(pair_seed(1130000, item))
+    frame = pair.left if image == "left" else pair.right
+    truth = np.asarray(pair.truth[f"bbox_{image}_px"], dtype=np.float64)
+    found = Cascade().detect(frame)
+    assert len(found) == 1 and found[0].network_keypoints_px is not None
+    assert iou(truth, np.asarray([found[0].box_px]))[0] > 0.8
+    monkeypatch.setattr(mtcnn, "stripe_bumps", lambda grey, band: [])
+    assert Cascade().detect(frame) == []  # the networks and the R-Net boxes' rescue miss it
 
 
 def test_the_rescue_threshold_is_checked() -> None:
