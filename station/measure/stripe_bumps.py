@@ -30,7 +30,7 @@ BRIDGE_COLUMNS = 3  # on columns within a run may be this many apart
 STRIP_HALF_ROWS = 30  # rows either side of the line searched for the stripe
 MIN_CONTRAST_GREY = 15.0  # a column is lit when its stripe peak is this far above the strip's median
 MAX_LENGTH_PX = 300  # longer runs are no small bead (P-Net frames those)
-MIN_PLAIN_BLOCKS = 4
+MIN_PLAIN_BLOCKS = 4  # fewer plain blocks fit no line worth judging by
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,7 @@ class Bump:
 def stripe_bumps(grey: NDArray[np.uint8], band: StripeBand) -> list[Bump]:
     """The bumps of the stripe in ``band`` (of ``grey``), left to right; [] without a line to judge by."""
     blocks = band.blocks
-    if blocks is None or blocks.shape[0] < 8 or band.height_px > band.width_px:
+    if blocks is None or band.height_px > band.width_px:
         return []
     plain = plain_blocks(blocks)
     if int(plain.sum()) < MIN_PLAIN_BLOCKS:
