@@ -35,6 +35,33 @@ def _truth(pair: RenderedPair) -> tuple[np.ndarray, tuple[float, float, float, f
     return truth, box, along  # type: ignore[return-value]
 
 
+def _rnet(cascade: Cascade, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The prepared image, its integral and R-Net's boxes, as ``detect``'s first pass makes them."""
+    import cv2
+
+    image = cascade.prepare(frame)
+    integral = cv2.integral(image)
+    boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
+    return image, integral, boxes
+
+
+def _onet(
+    cascade: Cascade, frame: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """As :func:`_rnet`, then O-Net's boxes and key points."""
+    image, integral, boxes = _rnet(cascade, frame)
+    boxes, points = cascade.stage3(image, boxes, integral)
+    return image, integral, boxes, points
+
+
+def _second(boxes: np.ndarray, dx_px: float) -> np.ndarray:
+    """The first O-Net box moved ``dx_px`` along the columns, at half its score: a second detection."""
+    row = boxes[:1].copy()
+    row[0, [0, 2]] += dx_px
+    row[0, 4] = 0.5 * boxes[0, 4]
+    return row
+
+
 @pytest.mark.parametrize("i", [0, 1, 2])
 @pytest.mark.parametrize("outward", [True, False])
 def test_points_off_along_the_stripe_come_back_to_the_toes_and_the_crown(i: int, outward: bool) -> None:
@@ -218,20 +245,15 @@ def test_a_reading_not_whole_from_lnets_points_is_read_again_in_the_wider_roi(
 
 def test_a_detection_with_key_points_off_the_image_is_dropped() -> None:
     """A bead box frames its key points, which are stripe pixels: points off the image frame no bead."""
-    import cv2
 
     for stripe in (False, True):
         cascade = Cascade(stripe_keypoints=stripe)
-        image = cascade.prepare(_pair(0).left)
-        integral = cv2.integral(image)
-        boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
-        boxes, points = cascade.stage3(image, boxes, integral)
+        image, integral, boxes, points = _onet(cascade, _pair(0).left)
         assert points is not None and len(boxes) >= 1
         kept = cascade.keypoints(image, boxes, points, integral)
         beside = points[:1].copy()
         beside[0, :, 0] -= beside[0, :, 0].min() + 40.0  # the same bead's shape, 40 px off the left edge
-        row = boxes[:1].copy()
-        row[0, 4] = 0.5 * boxes[0, 4]
+        row = _second(boxes, 0.0)
         more = cascade.keypoints(image, np.vstack([boxes, row]), np.concatenate([points, beside]), integral)
         assert len(more) == len(kept)
         np.testing.assert_allclose(more[0].box_px, kept[0].box_px)
@@ -243,15 +265,11 @@ def test_a_box_whose_stripe_shows_nothing_beside_a_read_bead_is_dropped(
     """One seam crosses the laser line once: a second box over a part of a bead the stripe shows, whose own
     stripe shows no section, frames that bead's stripe again. Apart from it, it stands (if O-Net is sure
     enough of it: ``stripe_unread_min_score``, off here and tested below)."""
-    import cv2
 
     import station.measure.mtcnn as mtcnn
 
     cascade = Cascade(stripe_keypoints=True, stripe_unread_min_score=0.0)
-    image = cascade.prepare(_pair(0).left)
-    integral = cv2.integral(image)
-    boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
-    boxes, points = cascade.stage3(image, boxes, integral)
+    image, integral, boxes, points = _onet(cascade, _pair(0).left)
     assert points is not None and len(boxes) == 1
     real = mtcnn.read_stripe
     second: list[np.ndarray] = []
@@ -272,9 +290,7 @@ def test_a_box_whose_stripe_shows_nothing_beside_a_read_bead_is_dropped(
         other = points[:1].copy()
         other[0, :, 0] += shift_share * length
         second[:] = [other[0]]
-        row = boxes[:1].copy()
-        row[0, [0, 2]] += shift_share * length
-        row[0, 4] = 0.5 * boxes[0, 4]
+        row = _second(boxes, shift_share * length)
         found = cascade.keypoints(image, np.vstack([boxes, row]), np.concatenate([points, other]), integral)
         assert len(found) == kept
         assert found[0].network_keypoints_px is not None  # the bead, read from the stripe, comes first
@@ -286,15 +302,11 @@ def test_a_second_box_whose_stripe_reads_into_a_found_beads_span_is_dropped(
     """B and C are where the stripe leaves the substrate for the bead, so two beads' spans are disjoint. A
     lower-scored box beside a bead whose reading reaches into that bead's span (its flank read as the side
     of a bead of its own) is dropped; one whose span is clear of it stands."""
-    import cv2
 
     import station.measure.mtcnn as mtcnn
 
     cascade = Cascade(stripe_keypoints=True, stripe_unread_min_score=0.0)
-    image = cascade.prepare(_pair(0).left)
-    integral = cv2.integral(image)
-    boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
-    boxes, points = cascade.stage3(image, boxes, integral)
+    image, integral, boxes, points = _onet(cascade, _pair(0).left)
     assert points is not None and len(boxes) == 1
     bead = cascade.keypoints(image, boxes, points, integral)[0].keypoints_px
     assert bead is not None
@@ -319,9 +331,7 @@ def test_a_second_box_whose_stripe_reads_into_a_found_beads_span_is_dropped(
         shift[0] = span - overlap_px
         other = points[:1].copy()
         other[0, :, 0] -= 1.6 * span  # boxes apart: only the stripe's spans meet
-        row = boxes[:1].copy()
-        row[0, [0, 2]] -= 1.6 * span
-        row[0, 4] = 0.5 * boxes[0, 4]
+        row = _second(boxes, -1.6 * span)
         found = cascade.keypoints(image, np.vstack([boxes, row]), np.concatenate([points, other]), integral)
         assert len(found) == kept
         np.testing.assert_allclose(found[0].keypoints_px, bead)  # the surer bead stands
@@ -330,7 +340,6 @@ def test_a_second_box_whose_stripe_reads_into_a_found_beads_span_is_dropped(
 def test_where_nothing_passes_onet_a_box_counts_only_if_its_stripe_shows_a_bead() -> None:
     """The stripe rescue: a small flat bead O-Net scores 0.21 (under its 0.25) is found where its stripe
     shows the section; a frame without a bead, where O-Net scores a box 0.12, stays empty."""
-    import cv2
 
     from station.train.samples import iou
 
@@ -344,9 +353,7 @@ def test_where_nothing_passes_onet_a_box_counts_only_if_its_stripe_shows_a_bead(
     empty = render_random_section(pair_seed(1040000, 77))
     assert not empty.truth["bead_present"]
     cascade = Cascade()
-    image = cascade.prepare(empty.left)
-    integral = cv2.integral(image)
-    boxes = cascade.stage2(image, cascade.stage1(image, cascade.find_band(image), integral), integral)
+    image, integral, boxes = _rnet(cascade, empty.left)
     low, _ = cascade.stage3(image, boxes, integral, threshold=cascade.stripe_rescue_threshold)
     assert len(low) >= 1  # O-Net would take a box at the rescue's threshold ...
     assert cascade.detect(empty.left) == []  # ... but its stripe shows no bead
